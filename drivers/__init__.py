@@ -12,7 +12,9 @@ URL                                         link
 ``serial-tcp://HOST:PORT``                  the ASCII line protocol over TCP
 ==========================================  =============================================
 
-Query parameters, all optional: ``device_id`` (Modbus unit, default 1), ``baudrate``, and the
+Query parameters, all optional: ``device_id`` (Modbus unit, default 1), ``baudrate``,
+``exchange`` (``auto``, the default: one transaction per cycle where the device offers it;
+``off``: separate read and write requests), and the
 link settings of :class:`drivers.link.LinkPolicy` (``timeout_s``, ``retries``,
 ``backoff_initial_s``, ``backoff_max_s``, ``connect_timeout_s``).  A mapping may carry the same
 keys next to ``url``.  A malformed URL raises :class:`~service.errors.ConfigError`.
@@ -53,9 +55,13 @@ def open_mount(url_or_config: str | dict) -> Mount:
     policy = LinkPolicy.from_mapping({k: query.pop(k) for k in list(query) if k in _POLICY_KEYS})
     baudrate = _int(query.pop("baudrate", "115200"), "baudrate", url)
     device_id = _int(query.pop("device_id", "1"), "device_id", url)
+    exchange_text = query.pop("exchange", "auto").lower()
+    if exchange_text not in ("auto", "off"):
+        raise ConfigError(f"mount URL {url!r}: exchange must be 'auto' or 'off', got {exchange_text!r}")
+    exchange = exchange_text == "auto"
     if query:
         raise ConfigError(f"mount URL {url!r}: unknown option(s) {sorted(query)}; known: "
-                          f"{sorted(_POLICY_KEYS | {'baudrate', 'device_id'})}")
+                          f"{sorted(_POLICY_KEYS | {'baudrate', 'device_id', 'exchange'})}")
 
     if scheme in ("modbus-tcp", "serial-tcp"):
         host = parts.hostname
@@ -67,20 +73,21 @@ def open_mount(url_or_config: str | dict) -> Mount:
             raise ConfigError(f"mount URL {url!r} needs a host, e.g. {scheme}://127.0.0.1:{502 if scheme == 'modbus-tcp' else 4001}")
         if scheme == "modbus-tcp":
             from drivers.modbus import ModbusMount
-            return ModbusMount(host=host, port=port or 502, device_id=device_id, policy=policy)
+            return ModbusMount(host=host, port=port or 502, device_id=device_id, policy=policy, exchange=exchange)
         if port is None:
             raise ConfigError(f"mount URL {url!r} needs a port, e.g. serial-tcp://{host}:4001")
         from drivers.serial import SerialMount
-        return SerialMount(host=host, tcp_port=port, policy=policy)
+        return SerialMount(host=host, tcp_port=port, policy=policy, exchange=exchange)
 
     path = parts.path
     if parts.netloc or not path.startswith("/"):
         raise ConfigError(f"mount URL {url!r}: give the device as an absolute path, e.g. {scheme}:///dev/ttyUSB0")
     if scheme == "modbus-rtu":
         from drivers.modbus import ModbusMount
-        return ModbusMount(serial_port=path, baudrate=baudrate, device_id=device_id, policy=policy)
+        return ModbusMount(serial_port=path, baudrate=baudrate, device_id=device_id, policy=policy,
+                           exchange=exchange)
     from drivers.serial import SerialMount
-    return SerialMount(path, baudrate=baudrate, policy=policy)
+    return SerialMount(path, baudrate=baudrate, policy=policy, exchange=exchange)
 
 
 def _int(text: str, name: str, url: str) -> int:

@@ -116,6 +116,48 @@ class Mount(Protocol):
         """Vendor, model and encoder scales from the device's information registers."""
 
 
+#: Capability bits of the device information (the same bits in both wire protocols).
+CAPABILITY_CAMERA = 1 << 0  # the device carries a star camera
+CAPABILITY_EXCHANGE = 1 << 1  # one transaction per cycle: Modbus function 23, the CYC line
+
+
+class CommandKind(enum.IntEnum):
+    """What a cycle transaction commands (the values are the Modbus command codes)."""
+
+    NONE = 0  # no motion command: the transaction only feeds the watchdog and reads the encoders
+    POSITION = 2  # servo to (l_deg, b_deg)
+    TRACK = 5  # be at (l_deg, b_deg) at the latest encoder latch, moving at (l_deg_s, b_deg_s)
+
+
+@dataclass(frozen=True, slots=True)
+class CycleCommand:
+    """The motion command that rides in one cycle transaction (see :class:`CycleExchange`)."""
+
+    kind: CommandKind
+    l_deg: float = 0.0
+    b_deg: float = 0.0
+    l_deg_s: float = 0.0
+    b_deg_s: float = 0.0
+
+
+@runtime_checkable
+class CycleExchange(Protocol):
+    """A mount that does a whole command cycle in one transaction.
+
+    ``exchange`` writes the command (or, with None, only feeds the watchdog), then latches and
+    reads both encoders, in one request and one reply: Modbus "read/write multiple registers"
+    (function 23, whose write is done before its read), or the ``CYC`` line of the ASCII
+    protocol.  A ``TRACK`` command refers to the latch *before* this transaction's own, i.e. the
+    reading the command was computed from.  ``supports_exchange`` is true once connected to a
+    device that offers it (capability bit ``CAPABILITY_EXCHANGE``) unless switched off.
+    """
+
+    supports_exchange: bool
+
+    async def exchange(self, command: CycleCommand | None) -> EncoderReading:
+        """Send ``command`` with the heartbeat, and return the encoders latched after it."""
+
+
 class CameraStatus(enum.IntEnum):
     """State of the star camera's latest measurement."""
 

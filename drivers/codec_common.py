@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from drivers.base import CameraOffset, CameraStatus, EncoderReading, FaultCode, StatusFlag
 
-from service.errors import BadFrameError, InputError
+from service.errors import BadFrameError, DeviceFaultError, InputError
 
 INT32_MIN = -(1 << 31)
 INT32_MAX = (1 << 31) - 1
@@ -224,3 +224,11 @@ def check_camera_status(value: int, what: str) -> CameraStatus:
         return CameraStatus(value)
     except ValueError as exc:
         raise BadFrameError(f"{what}: unknown camera status {value}") from exc
+
+
+def trusted_reading(reading: EncoderReading, device: str) -> EncoderReading:
+    """``reading``, unless the device flags an encoder as stale (stuck): then DeviceFaultError."""
+    if reading.status & StatusFlag.ENCODER_STALE:
+        raise DeviceFaultError(f"the {device} reports a stale (stuck) encoder; "
+                               "its angles cannot be trusted", code=int(FaultCode.ENCODER_STUCK))
+    return reading

@@ -18,10 +18,11 @@ from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOEx
 from pymodbus.framer import FramerType
 
 from drivers import modbus_codec as mc
-from drivers.base import (CameraOffset, DeviceInfo, DeviceStatus, EncoderReading, FaultCode, Mount,
-                          StarCamera, StatusFlag)
+from drivers.base import (CameraOffset, CommandKind, CycleCommand, CycleExchange, DeviceInfo, DeviceStatus,
+                          EncoderReading, FaultCode, Mount, StarCamera)
 from drivers.codec_common import (b_deg_to_counts, camera_offset_from_block, deg_s_to_microdeg_s,
-                                  deg_to_microdeg, l_deg_to_counts, reading_from_block)
+                                  deg_to_microdeg, l_deg_to_counts, reading_from_block,
+                                  trusted_reading)
 from drivers.link import LinkPolicy, with_retries
 from service.errors import (BadFrameError, DeviceFaultError, LinkDownError, LinkError,
                             LinkTimeoutError)
@@ -29,12 +30,16 @@ from service.errors import (BadFrameError, DeviceFaultError, LinkDownError, Link
 CAMERA_POLLS = 20  # result reads before a camera exposure counts as lost
 
 
-class ModbusMount(Mount, StarCamera):
-    """A mount behind a Modbus TCP or RTU link (implements :class:`drivers.base.Mount`)."""
+class ModbusMount(Mount, StarCamera, CycleExchange):
+    """A mount behind a Modbus TCP or RTU link (implements :class:`drivers.base.Mount`).
+
+    ``exchange=False`` keeps the cycle to separate read and write requests even when the device
+    offers the one-transaction cycle (function 23).
+    """
 
     def __init__(self, *, host: str | None = None, port: int = 502, serial_port: str | None = None,
                  baudrate: int = 115200, device_id: int = mc.DEVICE_ID,
-                 policy: LinkPolicy | None = None) -> None:
+                 policy: LinkPolicy | None = None, exchange: bool = True) -> None:
         if (host is None) == (serial_port is None):
             raise ValueError("give exactly one of host (Modbus TCP) or serial_port (Modbus RTU)")
         self.host, self.port = host, int(port)
@@ -47,6 +52,12 @@ class ModbusMount(Mount, StarCamera):
         self._heartbeat_counter = 0
         self._last_device_time_s = -1.0
         self._lock = asyncio.Lock()
+        self.exchange_allowed = bool(exchange)
+
+    @property
+    def supports_exchange(self) -> bool:
+        """True when connected to a device that offers function 23, and not switched off."""
+        return self.exchange_allowed and bool(self.capabilities & mc.CAPABILITY_EXCHANGE)
 
     @property
     def describe(self) -> str:
@@ -199,10 +210,7 @@ class ModbusMount(Mount, StarCamera):
         reading = await self._read(mc.ENCODER_ADDRESS, mc.ENCODER_COUNT, "reading the encoders",
                                    lambda regs: self._fresh(reading_from_block(mc.decode_encoder_block(regs),
                                                                                cpr_l, cpr_b)))
-        if reading.status & StatusFlag.ENCODER_STALE:
-            raise DeviceFaultError(f"the {self.describe} reports a stale (stuck) encoder; "
-                                   "its angles cannot be trusted", code=int(FaultCode.ENCODER_STUCK))
-        return reading
+        return trusted_reading(reading, self.describe)
 
     def _fresh(self, reading: EncoderReading) -> EncoderReading:
         """Refuse a reading older than the last one: a late reply to an earlier request (RTU)."""
@@ -221,10 +229,21 @@ class ModbusMount(Mount, StarCamera):
                             heartbeat_timeout_s=block.watchdog_timeout_ms / 1000.0,
                             extra={"transport": "modbus-tcp" if self.host is not None else "modbus-rtu"})
 
-    async def command_position(self, l_deg: float, b_deg: float) -> None:
+    def _motion(self, kind: CommandKind, l_deg: float = 0.0, b_deg: float = 0.0, l_deg_s: float = 0.0,
+                b_deg_s: float = 0.0) -> mc.MotionRequest:
         cpr_l, cpr_b = self._scales()
-        request = mc.MotionRequest(mc.Command.MOVE_POSITION, l_counts=l_deg_to_counts(l_deg, cpr_l),
-                                   b_counts=b_deg_to_counts(b_deg, cpr_b))
+        if kind is CommandKind.POSITION:
+            return mc.MotionRequest(mc.Command.MOVE_POSITION, l_counts=l_deg_to_counts(l_deg, cpr_l),
+                                    b_counts=b_deg_to_counts(b_deg, cpr_b))
+        if kind is CommandKind.TRACK:
+            return mc.MotionRequest(mc.Command.MOVE_TRACK, l_counts=l_deg_to_counts(l_deg, cpr_l),
+                                    b_counts=b_deg_to_counts(b_deg, cpr_b),
+                                    l_rate_microdeg_s=deg_s_to_microdeg_s(l_deg_s, "L rate"),
+                                    b_rate_microdeg_s=deg_s_to_microdeg_s(b_deg_s, "B rate"))
+        raise ValueError(f"no motion request for {kind!r}")
+
+    async def command_position(self, l_deg: float, b_deg: float) -> None:
+        request = self._motion(CommandKind.POSITION, l_deg, b_deg)
         await self._write(mc.MOTION_ADDRESS, mc.encode_motion(request), "the position command")
 
     async def command_rate(self, l_deg_s: float, b_deg_s: float) -> None:
@@ -235,12 +254,25 @@ class ModbusMount(Mount, StarCamera):
         await self._write(mc.MOTION_ADDRESS, mc.encode_motion(request), "the rate command")
 
     async def command_track(self, l_deg: float, b_deg: float, l_deg_s: float, b_deg_s: float) -> None:
-        cpr_l, cpr_b = self._scales()
-        request = mc.MotionRequest(mc.Command.MOVE_TRACK, l_counts=l_deg_to_counts(l_deg, cpr_l),
-                                   b_counts=b_deg_to_counts(b_deg, cpr_b),
-                                   l_rate_microdeg_s=deg_s_to_microdeg_s(l_deg_s, "L rate"),
-                                   b_rate_microdeg_s=deg_s_to_microdeg_s(b_deg_s, "B rate"))
+        request = self._motion(CommandKind.TRACK, l_deg, b_deg, l_deg_s, b_deg_s)
         await self._write(mc.MOTION_ADDRESS, mc.encode_motion(request), "the trajectory command")
+
+    async def exchange(self, command: CycleCommand | None) -> EncoderReading:
+        """The whole cycle in one function-23 request: command and heartbeat in, encoders out."""
+        if not self.supports_exchange:
+            raise LinkError(f"the {self.describe} does not offer the one-transaction cycle (function 23)")
+        cpr_l, cpr_b = self._scales()
+        request = None
+        if command is not None and command.kind is not CommandKind.NONE:
+            request = self._motion(command.kind, command.l_deg, command.b_deg, command.l_deg_s, command.b_deg_s)
+        self._heartbeat_counter = (self._heartbeat_counter + 1) & 0xFFFF
+        address, values = mc.encode_exchange_write(request, self._heartbeat_counter)
+        reading = await self._transact(
+            "the cycle transaction",
+            lambda c: c.readwrite_registers(read_address=mc.ENCODER_ADDRESS, read_count=mc.ENCODER_COUNT,
+                                            write_address=address, values=values, device_id=self.device_id),
+            lambda regs: self._fresh(reading_from_block(mc.decode_encoder_block(regs), cpr_l, cpr_b)))
+        return trusted_reading(reading, self.describe)
 
     async def stop(self) -> None:
         await self._write(mc.COMMAND_ADDRESS, [int(mc.Command.STOP)], "the stop command")

@@ -1,6 +1,7 @@
 """The xymount Modbus register map, and pure encode/decode functions for it (no I/O).
 
-All data are **holding registers** (read with function 3, written with 6 or 16), addressed from
+All data are **holding registers** (read with function 3, written with 6 or 16, or both in one
+request with function 23, the cycle transaction: see ``encode_exchange_write``), addressed from
 0 as on the wire (the "protocol address").  32-bit values take two registers in **big-endian
 word order** (high word at the lower address, "ABCD"), 64-bit values four.  The full table with
 units and access is in ``docs/protocol.md``; in short:
@@ -12,7 +13,7 @@ address   regs  content
 1         1     protocol version                                                  (ro)
 2, 4      2+2   encoder counts per revolution, L then B (uint32)                  (ro)
 6         1     firmware version, major << 8 | minor                              (ro)
-7         1     capability bits (bit 0: star camera)                              (ro)
+7         1     capability bits (bit 0: star camera, bit 1: cycle transaction)    (ro)
 8, 12     4+4   vendor and model, 8 ASCII characters each, NUL padded            (ro)
 32        12    encoder block: L, B counts (int32), device time us (uint64),
                 status word, fault code, watchdog timeout ms, CRC-16             (ro)
@@ -36,7 +37,8 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from drivers.base import DeviceInfo, FaultCode
+# The capability bits of register 7 are shared with the line protocol's INFO reply.
+from drivers.base import CAPABILITY_CAMERA, CAPABILITY_EXCHANGE, DeviceInfo, FaultCode  # noqa: F401
 from drivers.codec_common import (CameraBlock, EncoderBlock, check_camera_status, check_fault_code,
                                   check_status_word,
                                   crc16_modbus, join_int32, join_uint64, registers_to_bytes,
@@ -60,7 +62,11 @@ CAMERA_REQUEST_ADDRESS, CAMERA_REQUEST_COUNT = 76, 5  # star L 76-77, star B 78-
 CAMERA_TRIGGER_ADDRESS = 80
 CONTROL_ADDRESS, CONTROL_COUNT = 64, 17  # the whole read-write area 64..80
 
-CAPABILITY_CAMERA = 1 << 0
+
+# The cycle transaction (function 23): one request writes the motion block and the heartbeat
+# (64..73, or the heartbeat 73 alone) and reads the encoder block (32..43).
+FC_READ_WRITE_MULTIPLE = 0x17
+EXCHANGE_WRITE_ADDRESS, EXCHANGE_WRITE_COUNT = MOTION_ADDRESS, MOTION_COUNT + 1
 
 # Modbus exception codes the device uses (Modbus application protocol, section 7).
 EXC_ILLEGAL_FUNCTION = 0x01
@@ -209,6 +215,54 @@ def decode_motion(registers) -> MotionRequest:
                          b_counts=join_int32(registers[2], registers[3]),
                          l_rate_microdeg_s=join_int32(registers[4], registers[5]),
                          b_rate_microdeg_s=join_int32(registers[6], registers[7]))
+
+
+# --- the cycle transaction (function 23) -------------------------------------------------------
+def encode_exchange_write(request: MotionRequest | None, heartbeat: int) -> tuple[int, list[int]]:
+    """(write address, registers) of a cycle transaction.
+
+    With a motion request: the setpoints, the command word and the heartbeat (64..73), so the
+    device takes the command and feeds its watchdog in one write; without one, the heartbeat
+    (73) alone.  Function 23 performs its write before its read, so the encoders come back
+    latched after the command was taken.
+    """
+    if not 0 <= heartbeat <= 0xFFFF:
+        raise InputError(f"heartbeat counter {heartbeat} is not a 16-bit word")
+    if request is None:
+        return HEARTBEAT_ADDRESS, [heartbeat]
+    return EXCHANGE_WRITE_ADDRESS, [*encode_motion(request), heartbeat]
+
+
+def encode_exchange_pdu(write_address: int, values: list[int]) -> bytes:
+    """The function-23 request PDU of a cycle transaction, as it goes on the wire.
+
+    Function code, read address and count (the encoder block), write address, count and byte
+    count, then the registers, all big-endian (Modbus application protocol, section 6.17).
+    """
+    if not 1 <= len(values) <= 121:
+        raise InputError(f"function 23 writes 1 to 121 registers, not {len(values)}")
+    for value in values:
+        if not 0 <= value <= 0xFFFF:
+            raise InputError(f"register value {value} is not a 16-bit word")
+    head = bytes([FC_READ_WRITE_MULTIPLE]) + ENCODER_ADDRESS.to_bytes(2, "big") + ENCODER_COUNT.to_bytes(2, "big")
+    head += write_address.to_bytes(2, "big") + len(values).to_bytes(2, "big") + bytes([2 * len(values)])
+    return head + registers_to_bytes(values)
+
+
+def decode_exchange_reply_pdu(pdu: bytes) -> EncoderBlock:
+    """The encoder block from a function-23 reply PDU (function, byte count, registers).
+
+    An exception reply (function 0x97) raises the project error for its code.
+    """
+    if len(pdu) >= 2 and pdu[0] == FC_READ_WRITE_MULTIPLE | 0x80:
+        raise exception_error(pdu[1], "the cycle transaction")
+    if len(pdu) < 2 or pdu[0] != FC_READ_WRITE_MULTIPLE:
+        raise BadFrameError(f"not a function-23 reply: {pdu[:4].hex()}")
+    if pdu[1] != 2 * ENCODER_COUNT or len(pdu) != 2 + pdu[1]:
+        raise BadFrameError(f"function-23 reply carries {len(pdu) - 2} bytes (byte count {pdu[1]}), "
+                            f"expected {2 * ENCODER_COUNT}")
+    registers = [int.from_bytes(pdu[i:i + 2], "big") for i in range(2, len(pdu), 2)]
+    return decode_encoder_block(registers)
 
 
 # --- errors -----------------------------------------------------------------------------------

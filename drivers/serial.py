@@ -16,23 +16,24 @@ import serial as pyserial
 import serial_asyncio_fast
 
 from drivers import serial_codec as sc
-from drivers.base import (CameraOffset, DeviceInfo, DeviceStatus, EncoderReading, FaultCode, Mount,
-                          StarCamera, StatusFlag)
+from drivers.base import (CAPABILITY_EXCHANGE, CameraOffset, CommandKind, CycleCommand, CycleExchange, DeviceInfo,
+                          DeviceStatus, EncoderReading, Mount, StarCamera)
 from drivers.codec_common import (b_deg_to_counts, camera_offset_from_block, deg_s_to_microdeg_s,
-                                  deg_to_microdeg, l_deg_to_counts, reading_from_block)
+                                  deg_to_microdeg, l_deg_to_counts, reading_from_block, trusted_reading)
 from drivers.link import LinkPolicy, with_retries
-from service.errors import BadFrameError, DeviceFaultError, LinkDownError, LinkError, LinkTimeoutError
+from service.errors import BadFrameError, LinkDownError, LinkError, LinkTimeoutError
 
 
-class SerialMount(Mount, StarCamera):
+class SerialMount(Mount, StarCamera, CycleExchange):
     """A mount behind the ASCII line protocol (implements :class:`drivers.base.Mount`).
 
     Give ``port`` (a serial device path such as ``/dev/ttyUSB0`` or ``/dev/pts/3``) or ``host``
-    and ``tcp_port`` (a serial-over-TCP converter).
+    and ``tcp_port`` (a serial-over-TCP converter).  ``exchange=False`` keeps the cycle to
+    separate ``ENC`` and command lines even when the device offers ``CYC``.
     """
 
     def __init__(self, port: str | None = None, *, baudrate: int = 115200, host: str | None = None,
-                 tcp_port: int | None = None, policy: LinkPolicy | None = None) -> None:
+                 tcp_port: int | None = None, policy: LinkPolicy | None = None, exchange: bool = True) -> None:
         if (port is None) == (host is None):
             raise ValueError("give exactly one of port (serial device) or host (serial over TCP)")
         if host is not None and tcp_port is None:
@@ -47,6 +48,12 @@ class SerialMount(Mount, StarCamera):
         self._tag = 0
         self._lock = asyncio.Lock()
         self.stale_replies_skipped = 0
+        self.exchange_allowed = bool(exchange)
+
+    @property
+    def supports_exchange(self) -> bool:
+        """True when connected to a device that offers the ``CYC`` line, and not switched off."""
+        return self.exchange_allowed and bool(self.capabilities & CAPABILITY_EXCHANGE)
 
     @property
     def describe(self) -> str:
@@ -171,10 +178,22 @@ class SerialMount(Mount, StarCamera):
         cpr_l, cpr_b = self._scales()
         reading = await self._transact(
             "ENC", (), lambda line: reading_from_block(sc.decode_encoder_reply(line), cpr_l, cpr_b))
-        if reading.status & StatusFlag.ENCODER_STALE:
-            raise DeviceFaultError(f"the {self.describe} reports a stale (stuck) encoder; "
-                                   "its angles cannot be trusted", code=int(FaultCode.ENCODER_STUCK))
-        return reading
+        return trusted_reading(reading, self.describe)
+
+    async def exchange(self, command: CycleCommand | None) -> EncoderReading:
+        """The whole cycle on one ``CYC`` line: command and heartbeat in, encoders out."""
+        if not self.supports_exchange:
+            raise LinkError(f"the {self.describe} does not offer the one-line cycle (CYC)")
+        cpr_l, cpr_b = self._scales()
+        args: tuple[int, ...] = (sc.CYC_NONE, 0, 0, 0, 0)
+        if command is not None and command.kind is CommandKind.POSITION:
+            args = (sc.CYC_POSITION, l_deg_to_counts(command.l_deg, cpr_l), b_deg_to_counts(command.b_deg, cpr_b), 0, 0)
+        elif command is not None and command.kind is CommandKind.TRACK:
+            args = (sc.CYC_TRACK, l_deg_to_counts(command.l_deg, cpr_l), b_deg_to_counts(command.b_deg, cpr_b),
+                    deg_s_to_microdeg_s(command.l_deg_s, "L rate"), deg_s_to_microdeg_s(command.b_deg_s, "B rate"))
+        reading = await self._transact(
+            "CYC", args, lambda line: reading_from_block(sc.decode_encoder_reply(line, "CYC"), cpr_l, cpr_b))
+        return trusted_reading(reading, self.describe)
 
     async def read_status(self) -> DeviceStatus:
         block = await self._transact("STAT", (), sc.decode_status_reply)

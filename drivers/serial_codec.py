@@ -20,7 +20,13 @@ request                         reply
 ``HB``                          ``OK HB``
 ``WDT timeout_ms``              ``OK WDT``
 ``CAM star_l_udeg star_b_udeg`` ``CAM status seq dx_mas dy_mas l b time_us``
+``CYC kind l b l_udeg_s b_udeg_s``  ``ENC ...`` as for ``ENC`` (the cycle transaction)
 ==============================  ======================================================
+
+``CYC`` is a whole command cycle on one line, for devices whose capability bits say so (bit 1):
+the device takes the command ``kind`` (0: none, 2: position ``l b``, 5: trajectory ``l b
+l_udeg_s b_udeg_s``, the Modbus command codes; unused fields are 0), feeds its watchdog, then
+latches the encoders and replies as to ``ENC``.
 
 Any request may instead be answered ``ERR code fault message...`` (see :class:`ErrorCode`).
 A request may start with a transaction tag ``@N`` (N in 0..65535), which the device copies to
@@ -64,7 +70,10 @@ class ProtocolError(InputError):
 
 #: verb -> number of integer arguments of the request
 REQUEST_ARITY = {"ENC": 0, "STAT": 0, "INFO": 0, "POS": 2, "RATE": 2, "TRK": 4, "STOP": 0, "RST": 0,
-                 "HB": 0, "WDT": 1, "CAM": 2}
+                 "HB": 0, "WDT": 1, "CAM": 2, "CYC": 5}
+
+#: The ``kind`` field of a ``CYC`` request (the Modbus command codes).
+CYC_NONE, CYC_POSITION, CYC_TRACK = 0, 2, 5
 
 
 # --- framing ----------------------------------------------------------------------------------
@@ -204,13 +213,13 @@ def reply_tag(line: bytes) -> int | None:
     return tag
 
 
-def _reply_tokens(line: bytes, verb: str, n_fields: int) -> list[str]:
-    """The fields of a reply to ``verb``; an ERR reply raises the matching project error."""
+def _reply_tokens(line: bytes, verb: str, n_fields: int, request: str | None = None) -> list[str]:
+    """The fields of a ``verb`` reply to ``request`` (default ``verb``); ERR raises the project error."""
     _tag, tokens = _split_tag(unframe(line).split(" "))
     if not tokens:
         raise BadFrameError(f"reply {line!r} has a tag but no content")
     if tokens[0] == "ERR":
-        raise reply_error(tokens, verb)
+        raise reply_error(tokens, request or verb)
     if tokens[0] != verb:
         raise BadFrameError(f"expected a {verb} reply, got {' '.join(tokens)[:60]!r}")
     if len(tokens) != n_fields + 1:
@@ -257,8 +266,9 @@ def _hex_status(field: str, verb: str):
         raise BadFrameError(f"{verb} reply: status {field!r} is not hexadecimal") from exc
 
 
-def decode_encoder_reply(line: bytes) -> EncoderBlock:
-    f = _reply_tokens(line, "ENC", 5)
+def decode_encoder_reply(line: bytes, request: str = "ENC") -> EncoderBlock:
+    """The ENC reply (to ``ENC``, or to the ``CYC`` cycle transaction: name it in ``request``)."""
+    f = _reply_tokens(line, "ENC", 5, request)
     l_counts, b_counts, time_us = _ints(f[:3], "ENC")
     status = _hex_status(f[3], "ENC")
     (fault,) = _ints(f[4:], "ENC")
@@ -285,7 +295,7 @@ def decode_info_reply(line: bytes) -> tuple[DeviceInfo, int]:
 
 
 def decode_ok_reply(line: bytes, verb: str) -> None:
-    f = _reply_tokens(line, "OK", 1)
+    f = _reply_tokens(line, "OK", 1, verb)
     if f[0] != verb:
         raise BadFrameError(f"expected 'OK {verb}', got 'OK {f[0]}'")
 

@@ -151,6 +151,10 @@ class LinkConfig(_Strict):
     timeout_s: float = Field(default=0.02, gt=0.0, le=10.0, description="for one reply")
     retries: int = Field(default=0, ge=0, le=5, description="extra attempts of a failed request")
     connect_timeout_s: float = Field(default=1.0, gt=0.0, le=60.0)
+    exchange: Literal["auto", "off"] = Field(
+        default="auto",
+        description="auto: each cycle is one transaction (Modbus function 23, the CYC line) where the device "
+                    "offers it; off: a separate read, command and heartbeat")
     watchdog_timeout_s: float = Field(
         default=0.5, ge=0.0, le=65.0,
         description="the device stops the axes when it hears nothing for this long (set at connect; 0 = off)")
@@ -166,7 +170,7 @@ class LinkConfig(_Strict):
     def driver_options(self) -> dict:
         """The mapping ``drivers.open_mount`` takes."""
         return {"url": self.url, "timeout_s": self.timeout_s, "retries": self.retries,
-                "connect_timeout_s": self.connect_timeout_s}
+                "connect_timeout_s": self.connect_timeout_s, "exchange": self.exchange}
 
 
 class CycleConfig(_Strict):

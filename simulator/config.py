@@ -54,6 +54,9 @@ class SimulatorConfig:
     model: str = "SIM-XY"
     firmware: str = "1.0"
     faults: dict = field(default_factory=dict)
+    #: Offer the one-transaction cycle (Modbus function 23, the CYC line); false acts as a drive
+    #: that only knows separate reads and writes.
+    cycle_transaction: bool = True
 
 
 _TOP_KEYS = {"errors", "errors_preset", "axes", "camera", "watchdog_timeout_s", "seed", "start",
@@ -128,7 +131,7 @@ def config_from_dict(data: dict) -> SimulatorConfig:
 
     device = data.get("device", {})
     _mapping(device, "device")
-    _known(device, {"vendor", "model", "firmware"}, "device")
+    _known(device, {"vendor", "model", "firmware", "cycle_transaction"}, "device")
     texts = {}
     for key, default in (("vendor", "xymount"), ("model", "SIM-XY"), ("firmware", "1.0")):
         value = device.get(key, default)
@@ -149,7 +152,8 @@ def config_from_dict(data: dict) -> SimulatorConfig:
     return SimulatorConfig(
         errors=errors, axis_l=axis_l, axis_b=axis_b, camera=camera,
         watchdog_timeout_s=_number(data, "watchdog_timeout_s", 1.0, "the configuration", minimum=0.0, maximum=65.535),
-        seed=seed, start_l_deg=start_l, start_b_deg=start_b, faults=dict(faults), **texts)
+        seed=seed, start_l_deg=start_l, start_b_deg=start_b, faults=dict(faults),
+        cycle_transaction=_bool(device, "cycle_transaction", True, "device"), **texts)
 
 
 def _axis(data, default: AxisConfig, where: str) -> AxisConfig:

@@ -20,13 +20,14 @@ reset.
 
 from __future__ import annotations
 
+import collections
 import enum
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.base import CameraStatus, DeviceInfo, FaultCode, StatusFlag
+from drivers.base import CAPABILITY_CAMERA, CAPABILITY_EXCHANGE, CameraStatus, DeviceInfo, FaultCode, StatusFlag
 from drivers.codec_common import (CameraBlock, EncoderBlock, arcsec_to_mas, counts_to_deg, deg_to_counts,
                                   wrap_l_deg)
 from service.errors import DeviceFaultError, LimitError
@@ -167,7 +168,8 @@ class MountDevice:
                                firmware=self.config.firmware,
                                counts_per_rev_l=self.config.axis_l.counts_per_rev,
                                counts_per_rev_b=self.config.axis_b.counts_per_rev)
-        self.capabilities = 1 if self.config.camera.available else 0
+        self.capabilities = ((CAPABILITY_CAMERA if self.config.camera.available else 0)
+                             | (CAPABILITY_EXCHANGE if self.config.cycle_transaction else 0))
         self.axis_l = AxisState(self.config.axis_l, self.config.start_l_deg)
         self.axis_b = AxisState(self.config.axis_b, self.config.start_b_deg)
         self._ticks = _ticks_at(self.clock.now_s())
@@ -182,6 +184,8 @@ class MountDevice:
         self.camera_sequence = 0
         self.last_camera: CameraResult = CameraResult(math.nan, math.nan, CameraStatus.NONE, 0)
         self.requests_served = 0
+        #: Requests received, by Modbus function ("fc3", "fc23", ...) or line verb ("ENC", "CYC", ...).
+        self.transactions: collections.Counter[str] = collections.Counter()
         self.latched_at_s = self.time_s  # device time of the latest encoder latch (MOVE_TRACK refers to it)
         self.faults.subscribe(self._on_fault_change)
         self._on_fault_change("stuck_encoder", self.faults.stuck_encoder)

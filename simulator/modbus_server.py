@@ -61,7 +61,15 @@ class ModbusDeviceHandler:
     async def handle(self, function_code: int, start_address: int, address: int, count: int,
                      registers: list[int], set_values) -> ExcCodes | None:
         device = self.device
+        if function_code != mc.FC_READ_WRITE_MULTIPLE or set_values is not None:
+            device.transactions[f"fc{function_code}"] += 1  # function 23 comes twice: count it once
+        if function_code == mc.FC_READ_WRITE_MULTIPLE and not device.capabilities & mc.CAPABILITY_EXCHANGE:
+            return ExcCodes.ILLEGAL_FUNCTION  # a drive without the cycle transaction
         delay_s = device.faults.reply_delay_s
+        # Function 23 comes here twice, write then read: its reply is held back once, after the
+        # write was taken (as a slow device would still act on the command it answers late).
+        if function_code == mc.FC_READ_WRITE_MULTIPLE and set_values is not None:
+            delay_s = 0.0
         if delay_s > 0.0:
             self.in_flight += 1
             self._quiet.clear()

@@ -20,7 +20,7 @@ import os
 import tty
 
 from drivers import serial_codec as sc
-from drivers.base import FaultCode
+from drivers.base import CAPABILITY_EXCHANGE, FaultCode
 from service.errors import BadFrameError, ConfigError, DeviceFaultError, LimitError
 from simulator.link_drop import DropLinkMixin
 from simulator.device import MountDevice
@@ -35,6 +35,7 @@ def answer(device: MountDevice, line: bytes) -> bytes:
     except sc.ProtocolError as exc:
         return sc.encode_error(exc.code, str(exc))
     tag, verb, args = request.tag, request.verb, request.args
+    device.transactions[verb] += 1
     try:
         if verb == "ENC":
             return sc.encode_encoder_reply(device.encoder_block(), tag)
@@ -42,6 +43,8 @@ def answer(device: MountDevice, line: bytes) -> bytes:
             return sc.encode_status_reply(device.encoder_block(), tag)
         if verb == "INFO":
             return sc.encode_info_reply(device.info, device.capabilities, tag)
+        if verb == "CYC":
+            return _cycle(device, args, tag)
         if verb == "POS":
             device.command_position_counts(*args)
         elif verb == "TRK":
@@ -64,6 +67,22 @@ def answer(device: MountDevice, line: bytes) -> bytes:
         return sc.encode_error(sc.ErrorCode.LIMIT, str(exc), tag=tag)
     except DeviceFaultError as exc:
         return sc.encode_error(sc.ErrorCode.FAULT_LATCHED, str(exc), FaultCode(exc.code), tag=tag)
+
+
+def _cycle(device: MountDevice, args: tuple[int, ...], tag: int | None) -> bytes:
+    """``CYC kind l b l_rate b_rate``: the command, the heartbeat, then the encoders latched after them."""
+    if not device.capabilities & CAPABILITY_EXCHANGE:
+        return sc.encode_error(sc.ErrorCode.UNKNOWN_COMMAND, "this device does not offer CYC", tag=tag)
+    kind = args[0]
+    if kind == sc.CYC_POSITION:
+        device.command_position_counts(args[1], args[2])
+    elif kind == sc.CYC_TRACK:
+        device.command_track_counts(args[1], args[2], args[3] / 1e6, args[4] / 1e6)
+    elif kind == sc.CYC_NONE:
+        device.heartbeat()
+    else:
+        return sc.encode_error(sc.ErrorCode.BAD_ARGUMENT, f"CYC kind {kind} is not 0, 2 or 5", tag=tag)
+    return sc.encode_encoder_reply(device.encoder_block(), tag)
 
 
 def garble(reply: bytes) -> bytes:

@@ -87,3 +87,52 @@ class FakeMount:
 
     async def info(self) -> DeviceInfo:
         return DeviceInfo("fake", "FAKE", "1.0", 1 << 26, 1 << 26)
+
+
+class ExchangeFakeMount(FakeMount):
+    """The fake mount with the one-transaction cycle (drivers.base.CycleExchange).
+
+    ``calls`` counts every transaction by name, so a test can check that a cycle is one
+    request; ``refuse_next`` makes the next exchange refuse its command (a value out of limits).
+    """
+
+    supports_exchange = True
+
+    def __init__(self, l_deg: float = 0.0, b_deg: float = 0.0) -> None:
+        super().__init__(l_deg, b_deg)
+        self.calls: dict[str, int] = {}
+        self.exchanged: list = []  # the command of every exchange (None: heartbeat only)
+        self.refuse_next = False
+
+    def _count(self, name: str) -> None:
+        self.calls[name] = self.calls.get(name, 0) + 1
+
+    async def read_encoders(self) -> EncoderReading:
+        self._count("read_encoders")
+        return await super().read_encoders()
+
+    async def command_position(self, l_deg: float, b_deg: float) -> None:
+        self._count("command_position")
+        await super().command_position(l_deg, b_deg)
+
+    async def heartbeat(self) -> None:
+        self._count("heartbeat")
+        await super().heartbeat()
+
+    async def exchange(self, command) -> EncoderReading:
+        from drivers.base import CommandKind
+        from service.errors import LimitError
+
+        self._count("exchange")
+        self._check()
+        if command is not None and self.refuse_next:
+            self.refuse_next = False
+            raise LimitError("the fake mount refuses this command (on purpose)")
+        if self.drop_reads > 0:
+            self.drop_reads -= 1
+            raise LinkTimeoutError("no reply from the fake mount (dropped on purpose)")
+        self.exchanged.append(command)
+        self.heartbeats += 1
+        if command is not None and command.kind is not CommandKind.NONE:
+            await FakeMount.command_position(self, command.l_deg, command.b_deg)
+        return await FakeMount.read_encoders(self)

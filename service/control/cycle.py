@@ -5,7 +5,10 @@ rate (default 100 Hz) on absolute deadlines.  Each cycle:
 
 1. takes the requests that arrived since the last cycle (new target, offset, stop, reset, a new
    pointing model): they all take effect here, at a cycle boundary, never half-way through;
-2. reads both encoders through the :class:`~drivers.base.Mount` protocol;
+2. reads both encoders through the :class:`~drivers.base.Mount` protocol; where the link offers
+   it (:class:`~drivers.base.CycleExchange`: Modbus function 23, the ``CYC`` line) this one
+   transaction also carries the command computed in the previous cycle and the heartbeat, so a
+   cycle is one request and one reply;
 3. checks the link and the drive: ``fault_after_cycles`` (at most 3) consecutive cycles without a
    fresh reading (a link error, or a reading whose device clock did not advance) go to FAULT; a
    drive fault (fault latched, stuck encoder, watchdog stop) goes to FAULT at once; entering
@@ -14,7 +17,9 @@ rate (default 100 Hz) on absolute deadlines.  Each cycle:
    middle of the time the command will hold, plus the offset) and checks the sky limits;
 5. applies the active pointing model in reverse (true -> encoder command) and checks the axes;
 6. moves the setpoint toward that command under the rate and acceleration limits;
-7. writes the position command; sends the device heartbeat at its interval.
+7. writes the position command (or, with the one-transaction cycle, keeps it for the next
+   cycle's transaction, aiming one period further ahead); sends the device heartbeat at its
+   interval (the one-transaction cycle feeds the watchdog every cycle).
 
 Requests come from the API on the same event loop; the cycle owns the mount, so no two
 coroutines ever talk to the device at once.  Time for targets is UTC: from the wall clock for
@@ -30,7 +35,8 @@ import math
 import time
 from dataclasses import dataclass, field
 
-from drivers.base import CameraOffset, EncoderReading, FaultCode, Mount, StarCamera, StatusFlag
+from drivers.base import (CameraOffset, CommandKind, CycleCommand, EncoderReading, FaultCode, Mount, StarCamera,
+                          StatusFlag)
 from service.config import ServiceConfig
 from service.control import sky
 from service.control.earth import earth_orientation_for
@@ -186,7 +192,13 @@ class Controller:
         self._can_feed_forward = callable(getattr(mount, "command_track", None))
         self._feed_forward = False  # chosen per target (see _apply)
         self._parking = False
+        # The setpoint trajectory the axes follow now, as (l, b, l rate, b rate, device time):
+        # what the following error is measured against.
         self._setpoint_ref: tuple[float, float, float, float, float] | None = None
+        # One transaction per cycle: the command computed from this cycle's reading goes out in
+        # the next cycle's transaction (with its setpoint trajectory), and the last one sent.
+        self._pending: tuple[CycleCommand, tuple] | None = None
+        self._sent_ref: tuple[float, float, float, float, float] | None = None
         self._readback = None
         self._sky_cache = None
         self._prev_utc: float | None = None
@@ -216,6 +228,7 @@ class Controller:
         self._prev_command: tuple[float, float] | None = None
         self._velocity_deg_s = (0.0, 0.0)  # of the encoders, from the last two good readings
         self._read_bad = False  # this cycle's reading did not come (debounce)
+        self._exchanged = False  # this cycle's reading came in a cycle transaction
         self._read_link_failed = False  # ... because of a link error
         self._prev_demand_utc = 0.0
         self._profile_l = AxisProfile(config.axes.L.max_rate_deg_s, config.axes.L.max_accel_deg_s2)
@@ -314,7 +327,7 @@ class Controller:
         await self._take_requests()
         stages = self.metrics.stages
 
-        self._read_bad = self._read_link_failed = False
+        self._read_bad = self._read_link_failed = self._exchanged = False
         reading = await self._read()
         t1 = time.monotonic()
         stages["read"].add(t1 - t0)
@@ -335,6 +348,8 @@ class Controller:
         now = time.monotonic()
         if self._read_link_failed:
             pass  # the heartbeat goes with the next good cycle (well inside the drive's watchdog)
+        elif self._exchanged:
+            self._last_heartbeat_mono = now  # the cycle transaction fed the watchdog
         elif now - self._last_heartbeat_mono >= self.config.cycle.heartbeat_interval_s:
             self._last_heartbeat_mono = now
             try:
@@ -344,15 +359,38 @@ class Controller:
             except LinkError as exc:
                 self._link_failed(f"link error on the heartbeat: {exc}")
 
+    @property
+    def one_transaction(self) -> bool:
+        """True when each cycle is one transaction (the link offers it, see drivers.base.CycleExchange)."""
+        return bool(getattr(self.mount, "supports_exchange", False))
+
     async def _read(self) -> EncoderReading | None:
-        """Read the encoders and judge the link and the drive; None if there is no fresh reading."""
+        """Read the encoders and judge the link and the drive; None if there is no fresh reading.
+
+        With the one-transaction cycle the same request carries the command kept from the last
+        cycle, and the heartbeat.
+        """
+        pending, self._pending = self._pending, None
+        exchange = self.one_transaction
         try:
-            reading = await self.mount.read_encoders()
+            if exchange:
+                reading = await self.mount.exchange(pending[0] if pending is not None else None)
+                self._exchanged = True
+                # The command in force until this latch is the one sent before this transaction.
+                self._setpoint_ref = self._sent_ref
+                if pending is not None:
+                    self._sent_ref = pending[1]
+            else:
+                reading = await self.mount.read_encoders()
         except DeviceFaultError as exc:
             self.link.ok = True
             await self._enter_fault(f"drive fault: {exc}")
             return None
-        except LinkError as exc:
+        except LimitError as exc:  # the device refused the command that rode in the transaction
+            self.link.ok = True
+            await self._begin_stop(f"the device refused the command: {exc}")
+            return None
+        except LinkError as exc:  # counted by the debounce, command or not
             await self._bad_reading(f"link error: {exc}", link_error=True)
             return None
         if reading.fault != FaultCode.NONE or reading.status & _DRIVE_FAULT_FLAGS:
@@ -416,6 +454,7 @@ class Controller:
         self.sm.go(State.FAULT, reason, self.cycle_index)
         self.target = None
         self.on_target = False
+        self._pending = None
         try:
             await self.mount.stop()
         except XymountError as exc:
@@ -434,8 +473,9 @@ class Controller:
             lead = self.period_s * getattr(self.time_source, "speed", 1.0)
         else:
             # Position commands make a staircase: aiming at the middle of the coming cycle halves
-            # its worst error.
-            lead = 0.5 * dt
+            # its worst error.  With one transaction per cycle the command goes out with the next
+            # cycle's reading, and holds for the period after that.
+            lead = (1.5 if self.one_transaction else 0.5) * dt
         dt = min(max(utc - prev, 0.0), 1.0) if prev is not None else dt
         if self._offsets_utc is not None:
             self.offsets.advance(min(max(utc - self._offsets_utc, 0.0), 1.0))
@@ -507,9 +547,21 @@ class Controller:
         t4 = time.monotonic()
         stages["limits"].add(t4 - t3)
 
+        if self._feed_forward:
+            new_ref = (sp_l - pl.velocity * lead, sp_b - pb.velocity * lead, pl.velocity, pb.velocity,
+                       reading.device_time_s)
+        else:
+            new_ref = (sp_l, sp_b, 0.0, 0.0, reading.device_time_s)
+        exchange = self.one_transaction
         try:
             if not send:
                 pass
+            elif exchange:
+                # Sent with the next cycle's reading.  A trajectory refers to the latch it was
+                # computed from, so only a real reading's command is kept (not an extrapolated one).
+                if measured:
+                    kind = CommandKind.TRACK if self._feed_forward else CommandKind.POSITION
+                    self._pending = (CycleCommand(kind, *new_ref[:4]), new_ref)
             elif self._feed_forward:
                 vl, vb = pl.velocity, pb.velocity
                 await self.mount.command_track(sp_l - vl * lead, sp_b - vb * lead, vl, vb)
@@ -527,8 +579,9 @@ class Controller:
             if self._write_failures >= self.config.cycle.fault_after_cycles:
                 await self._enter_fault(f"link error: {self._write_failures} position commands in a row failed ({exc})")
             return
-        self._write_failures = 0
-        stages["write"].add(time.monotonic() - t4)
+        if not exchange:
+            self._write_failures = 0
+            stages["write"].add(time.monotonic() - t4)
         d = self.demand
         # The previous cycle's setpoint trajectory, at this reading's time: where the axes should be now.
         ref = self._setpoint_ref
@@ -540,11 +593,8 @@ class Controller:
                                                                      ref[1] + ref[3] * since)
         else:
             self.following_error_arcsec = math.inf
-        if self._feed_forward:
-            self._setpoint_ref = (sp_l - pl.velocity * lead, sp_b - pb.velocity * lead, pl.velocity, pb.velocity,
-                                  reading.device_time_s)
-        else:
-            self._setpoint_ref = (sp_l, sp_b, 0.0, 0.0, reading.device_time_s)
+        if not exchange:
+            self._setpoint_ref = new_ref  # sent now: the axes follow it from here
         error = self.following_error_arcsec
         d.true_l_deg, d.true_b_deg, d.command_l_deg, d.command_b_deg = true_l, true_b, cmd_l, cmd_b
         d.setpoint_l_deg, d.setpoint_b_deg = sp_l, sp_b
@@ -645,6 +695,7 @@ class Controller:
         self.sm.go(State.STOPPING, reason, self.cycle_index)
         self.target = None
         self.on_target = False
+        self._pending = None
         self._stop_sent = False
         self._at_rest_cycles = 0
         await self._stopping(self.encoder)
@@ -700,7 +751,7 @@ class Controller:
             self._profile_continuous = self.sm.state in (State.SLEWING, State.TRACKING, State.WAITING)
             if not self._profile_continuous:
                 self.demand = _Demand()
-                self._setpoint_ref = None
+                self._setpoint_ref = self._sent_ref = None
                 self._prev_utc = None
             self.target = target
             if kind == "target":
@@ -804,6 +855,9 @@ class Controller:
         talks to the device meanwhile: this runs in the cycle's own task.
         """
         requests, self._measurements = self._measurements, []
+        if self._pending is not None and self._pending[0].kind is CommandKind.TRACK:
+            # A kept trajectory refers to the last latch, and the measurement latches again.
+            self._pending = None
         delay = deadline_s + 0.45 * self.period_s - time.monotonic()
         if delay > 0.0:
             await asyncio.sleep(delay)
@@ -1158,6 +1212,7 @@ class Controller:
             "model": self.active.describe(),
             "cycle": cycle | {"index": self.cycle_index, "tick": self.tick_index, "running": self.running},
             "link": {"ok": self.link.ok, "errors": self.link.errors, "last_error": self.link.last_error,
+                     "one_transaction": self.one_transaction,
                      "consecutive_bad_cycles": self.link.consecutive_bad,
                      "last_good_cycle": self.link.last_good_cycle},
             "time_source": self.time_source.name,

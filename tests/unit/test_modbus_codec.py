@@ -205,3 +205,49 @@ def test_random_registers_are_refused_unless_their_crc_happens_to_match(register
         assert not crc_ok or registers[8] & ~0x1FF or registers[9] > 5
         return
     assert crc_ok
+
+
+# --- the cycle transaction (function 23): golden bytes -----------------------------------------
+def test_cycle_transaction_write_block_and_pdu_golden_bytes():
+    request = mc.MotionRequest(mc.Command.MOVE_TRACK, l_counts=1_000_000, b_counts=-2_000_000,
+                               l_rate_microdeg_s=4178, b_rate_microdeg_s=-15)
+    address, values = mc.encode_exchange_write(request, heartbeat=7)
+    # Setpoints, command word 5 (MOVE_TRACK) and the heartbeat, from register 64.
+    assert address == 64
+    assert values == [0x000F, 0x4240, 0xFFE1, 0x7B80, 0x0000, 0x1052, 0xFFFF, 0xFFF1, 5, 7]
+    assert mc.encode_exchange_pdu(address, values) == bytes.fromhex(
+        "17" "0020" "000c" "0040" "000a" "14" "000f4240ffe17b8000001052fffffff1" "0005" "0007")
+    # Without a command: the heartbeat register alone.
+    assert mc.encode_exchange_write(None, heartbeat=0xBEEF) == (73, [0xBEEF])
+    assert mc.encode_exchange_pdu(73, [0xBEEF]) == bytes.fromhex("17" "0020" "000c" "0049" "0001" "02" "beef")
+
+
+def test_cycle_transaction_pdu_is_what_pymodbus_sends():
+    from pymodbus.pdu.register_message import ReadWriteMultipleRegistersRequest
+
+    address, values = mc.encode_exchange_write(mc.MotionRequest(mc.Command.MOVE_POSITION, 12, -34), 99)
+    pdu = ReadWriteMultipleRegistersRequest(read_address=mc.ENCODER_ADDRESS, read_count=mc.ENCODER_COUNT,
+                                            write_address=address, write_registers=values)
+    assert bytes([pdu.function_code]) + pdu.encode() == mc.encode_exchange_pdu(address, values)
+
+
+def test_cycle_transaction_reply_golden_bytes():
+    block = EncoderBlock(1_000_000, -2_000_000, 123_456_789, StatusFlag.READY | StatusFlag.MOVING_L,
+                         FaultCode.NONE, 500)
+    reply = bytes.fromhex("17" "18" "000f4240" "ffe17b80" "00000000075bcd15" "0003" "0000" "01f4" "11cf")
+    assert mc.decode_exchange_reply_pdu(reply) == block
+    with pytest.raises(BadFrameError, match="CRC"):
+        mc.decode_exchange_reply_pdu(reply[:-1] + b"\xce")
+    with pytest.raises(BadFrameError, match="carries"):
+        mc.decode_exchange_reply_pdu(reply[:-2])
+    with pytest.raises(LimitError):  # exception 3: the command was outside the limits
+        mc.decode_exchange_reply_pdu(bytes.fromhex("9703"))
+
+
+def test_cycle_transaction_refuses_what_does_not_fit():
+    with pytest.raises(InputError):
+        mc.encode_exchange_write(None, heartbeat=0x10000)
+    with pytest.raises(InputError):
+        mc.encode_exchange_pdu(64, [])
+    with pytest.raises(InputError):
+        mc.encode_exchange_pdu(64, [0x10000])

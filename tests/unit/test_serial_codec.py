@@ -167,3 +167,38 @@ def test_a_lower_case_checksum_is_refused():
     assert line != ENC_REPLY
     with pytest.raises(BadFrameError, match="upper-case hex"):
         sc.decode_encoder_reply(line)
+
+
+# --- the cycle transaction (CYC): golden bytes -----------------------------------------------
+def test_cycle_line_golden_bytes():
+    assert sc.encode_request("CYC", sc.CYC_TRACK, 1_000_000, -2_000_000, 4178, -15, tag=7) == \
+        b"@7 CYC 5 1000000 -2000000 4178 -15*29B2\r\n"
+    assert sc.encode_request("CYC", sc.CYC_NONE, 0, 0, 0, 0, tag=65535) == b"@65535 CYC 0 0 0 0 0*833A\r\n"
+    request = sc.decode_request(b"@7 CYC 5 1000000 -2000000 4178 -15*29B2\r\n")
+    assert request == sc.Request("CYC", (5, 1_000_000, -2_000_000, 4178, -15), 7)
+    with pytest.raises(sc.ProtocolError):
+        sc.decode_request(sc.frame("CYC 5 1 2"))  # all five fields, always
+
+
+def test_cycle_reply_is_the_encoder_reply_and_errors_name_the_request():
+    block = sc.decode_encoder_reply(b"@7 ENC 1000000 -2000000 123456789 0003 0*85B4\r\n", "CYC")
+    assert (block.l_counts, block.b_counts, block.device_time_us) == (1_000_000, -2_000_000, 123_456_789)
+    with pytest.raises(LimitError, match="refused CYC"):
+        sc.decode_encoder_reply(sc.encode_error(sc.ErrorCode.LIMIT, "L beyond travel", tag=7), "CYC")
+
+
+def test_the_simulated_device_answers_cyc_only_with_the_capability():
+    from simulator.config import config_from_dict
+    from simulator.device import MountDevice
+    from simulator.serial_server import answer
+
+    device = MountDevice()
+    reply = answer(device, sc.encode_request("CYC", sc.CYC_POSITION, 1000, -1000, 0, 0, tag=3))
+    assert sc.reply_tag(reply) == 3 and sc.decode_encoder_reply(reply, "CYC").fault == FaultCode.NONE
+    assert device.axis_l.target_deg > 0 and device.axis_b.target_deg < 0  # the command was taken
+    bad = answer(device, sc.encode_request("CYC", 3, 0, 0, 0, 0, tag=4))
+    with pytest.raises(LinkError, match="kind 3"):
+        sc.decode_encoder_reply(bad, "CYC")
+    old = MountDevice(config_from_dict({"device": {"cycle_transaction": False}}))
+    with pytest.raises(LinkError, match="does not offer CYC"):
+        sc.decode_encoder_reply(answer(old, sc.encode_request("CYC", 0, 0, 0, 0, 0, tag=5)), "CYC")
