@@ -14,7 +14,9 @@ and, after a warm-up, measures each scenario for ``--duration`` seconds at 100 H
   20,000 points, one after the other;
 * ``c``: a and b together;
 * ``d``: two busy-loop processes saturating both cores, once with ordinary scheduling and once
-  with ``cycle.realtime_priority`` (a second ``serve`` with that configuration).
+  with ``cycle.realtime_priority`` (a second ``serve`` with that configuration);
+* ``c-default-slice``: c again, on a ``serve`` whose controller keeps the kernel's default
+  scheduler slice (``cycle.slice_us: null``): what the short slice of the default buys.
 
 The cycle's numbers come from the service itself: ``GET /metrics`` before and after the window
 (the lateness histogram and the counters, so every cycle of the window counts, and none from
@@ -266,7 +268,9 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
     out = window(before, after)
     out |= {"scenario": kind, "busy_loops": busy, "state_at_end": status["state"], "fault_seen": faulted,
             "fault_reason": status["fault"], "load_average_1min": max(load_before, load_average()),
-            "realtime_priority": (status.get("controller") or {}).get("process", {}).get("realtime_priority")}
+            "realtime_priority": (status.get("controller") or {}).get("process", {}).get("realtime_priority"),
+            "slice_us": (status.get("controller") or {}).get("process", {}).get("slice_us"),
+            "one_transaction": status["link"].get("one_transaction")}
     flooders = [r for r in results if "rps" in r]
     if flooders:
         out["status_rps"] = sum(r["rps"] for r in flooders)
@@ -283,6 +287,8 @@ def main(argv=None) -> int:
     parser.add_argument("--duration", type=float, default=18.0, help="seconds measured per scenario (default 18)")
     parser.add_argument("--scenarios", default="baseline,a,b,c,d", help="which to run (default all)")
     parser.add_argument("--realtime-priority", type=int, default=20, help="cycle.realtime_priority for d")
+    parser.add_argument("--no-compare-slice", dest="compare_slice", action="store_false",
+                        help="skip c-default-slice: c again with the kernel's default scheduler slice")
     args = parser.parse_args(argv)
     kinds = args.scenarios.split(",")
     runs = []
@@ -291,20 +297,23 @@ def main(argv=None) -> int:
         files = {"diagnose": REPO / "examples" / "xy_flexure_run.csv", "fit": fit_csv(tmp / "fit-20000.csv")}
         import httpx
 
-        plan = [(k, False) for k in kinds if k != "d"]
+        from service.config import SIMULATOR_SITE
+
+        # (name, load, cycle configuration or None for the defaults): runs with a configuration
+        # of their own get a serve of their own, started after the default one's runs.
+        plan = [(k, k, None) for k in kinds if k in ("baseline", "a", "b", "c")]
         if "d" in kinds:
-            plan += [("d-ordinary", False), ("d", True)]
-        serve = None
+            plan += [("d-ordinary", "d", None), ("d", "d", {"realtime_priority": args.realtime_priority})]
+        if "c" in kinds and args.compare_slice:
+            plan += [("c-default-slice", "c", {"slice_us": None})]
+        serve, serve_config = None, None
         try:
-            for kind, realtime in plan:
-                if serve is None or realtime:
+            for kind, load, cycle_config in plan:
+                if serve is None or cycle_config != serve_config:
                     if serve is not None:
                         serve.stop()
-                    config = None
-                    if realtime:
-                        from service.config import SIMULATOR_SITE
-
-                        config = {"site": SIMULATOR_SITE, "cycle": {"realtime_priority": args.realtime_priority}}
+                    serve_config = cycle_config
+                    config = None if cycle_config is None else {"site": SIMULATOR_SITE, "cycle": cycle_config}
                     serve = Serve(tmp / f"data-{kind}", config)
                     with httpx.Client(base_url=serve.url + "/api/v1", timeout=30,
                                       headers={"Authorization": f"Bearer {serve.token}"}) as http:
@@ -317,8 +326,8 @@ def main(argv=None) -> int:
                             http.post("/reset").raise_for_status()
                             track_a_star(http, model=False)
                             time.sleep(2.0)
-                result = measure(serve, "none" if kind.startswith(("baseline", "d")) else kind, args.duration, files,
-                                 busy=kind.startswith("d"))
+                result = measure(serve, "none" if load in ("baseline", "d") else load, args.duration, files,
+                                 busy=load == "d")
                 result["scenario"] = kind
                 runs.append(result)
                 if not args.json:

@@ -187,6 +187,11 @@ class CycleConfig(_Strict):
         description="0: ordinary scheduling; 1-99: run the service's event loop (and so the cycle) under "
                     "the Linux SCHED_FIFO real-time policy at this priority, so other processes cannot delay "
                     "a tick (needs root or CAP_SYS_NICE; without it the service warns and runs normally)")
+    slice_us: float | None = Field(
+        default=100.0, ge=100.0, le=100000.0,
+        description="ask the Linux fair scheduler (EEVDF) for time slices this short for the controller, so "
+                    "its timer wake-ups run ahead of busy processes (no privilege needed, its CPU share is "
+                    "unchanged; none: the kernel's default slice)")
     cpu: int | None = Field(
         default=None, ge=0, le=1023,
         description="pin the controller process to this CPU (none: any CPU); the API process is not pinned")

@@ -18,6 +18,9 @@ import sys
 
 from service.errors import ConfigError
 
+DRIVE_SLICE_US = 100.0
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("simulator", help="run the simulated X-Y mount (Modbus TCP/RTU, ASCII serial)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -44,6 +47,11 @@ def run(args) -> int:
         raise ConfigError("give at least one link: --modbus-tcp, --modbus-rtu, --serial or --serial-tcp")
     if not args.speed > 0:
         raise ConfigError(f"--speed must be positive, got {args.speed}")
+    from service.control.scheduling import request_short_slice
+
+    # The simulated drive stands for electronics with a processor of their own: its replies
+    # should not wait behind busy processes either (a short slice; no privilege needed).
+    request_short_slice(DRIVE_SLICE_US)
     try:
         asyncio.run(serve(args))
     except KeyboardInterrupt:

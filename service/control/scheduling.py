@@ -19,6 +19,7 @@ import ctypes.util
 import gc
 import logging
 import os
+import platform
 import sys
 
 log = logging.getLogger(__name__)
@@ -73,6 +74,54 @@ def pin_to_cpu(cpu: int) -> bool:
     return True
 
 
+_SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274, "armv7l": 380, "i686": 351, "ppc64le": 355, "riscv64": 274}
+_SCHED_ATTR_SIZE = 48  # SCHED_ATTR_SIZE_VER0: size, policy, flags, nice, priority, runtime, deadline, period
+
+
+def request_short_slice(slice_us: float) -> bool:
+    """Ask the kernel's fair scheduler (EEVDF, Linux 6.6 and later) for a short time slice.
+
+    A task with a shorter slice gets an earlier virtual deadline, so when its timer wakes it the
+    kernel runs it ahead of the tasks that used their longer slices, instead of after them: the
+    wake-up latency of a 100 Hz cycle beside busy processes falls from milliseconds towards
+    the slice.  The process's share of the CPU (its weight, its nice value) does not change, so
+    this needs no privilege; it is ``sched_setattr`` with SCHED_OTHER and ``sched_runtime`` set
+    to the slice (0.1 to 100 ms).  Kernels before 6.12 take it and ignore it.
+    """
+    number = _SYS_SCHED_SETATTR.get(platform.machine())
+    if number is None:
+        log.warning("cannot request a short scheduler slice on %s: the system call number is not known",
+                    platform.machine())
+        return False
+    slice_ns = int(round(slice_us * 1000))
+
+    class SchedAttr(ctypes.Structure):
+        _fields_ = [("size", ctypes.c_uint32), ("sched_policy", ctypes.c_uint32), ("sched_flags", ctypes.c_uint64),
+                    ("sched_nice", ctypes.c_int32), ("sched_priority", ctypes.c_uint32),
+                    ("sched_runtime", ctypes.c_uint64), ("sched_deadline", ctypes.c_uint64),
+                    ("sched_period", ctypes.c_uint64)]
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+        failed = []
+        for tid in _threads():
+            attr = SchedAttr(size=_SCHED_ATTR_SIZE, sched_policy=os.SCHED_OTHER, sched_nice=nice,
+                             sched_runtime=slice_ns)
+            if libc.syscall(number, tid, ctypes.byref(attr), 0) != 0:
+                errno = ctypes.get_errno()
+                if errno != 3:  # ESRCH: the thread ended meanwhile
+                    failed.append(os.strerror(errno))
+    except (OSError, AttributeError) as exc:
+        failed = [str(exc)]
+    if failed:
+        log.warning("cannot request a %g us scheduler slice (sched_setattr: %s); the cycle wakes with the "
+                    "default slice", slice_us, failed[0])
+        return False
+    log.info("the controller asks the scheduler for %g us slices", slice_us)
+    return True
+
+
 def lock_memory() -> bool:
     """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page of the controller is ever swapped out.
 
@@ -114,6 +163,8 @@ def tune_process(cycle_config) -> dict:
         achieved["cpu"] = cpu
     if getattr(cycle_config, "lock_memory", False):
         achieved["memory_locked"] = lock_memory()
+    slice_us = getattr(cycle_config, "slice_us", None)
+    achieved["slice_us"] = slice_us if slice_us and request_short_slice(slice_us) else None
     priority = getattr(cycle_config, "realtime_priority", 0)
     if priority and use_realtime_scheduling(priority):
         achieved["realtime_priority"] = priority

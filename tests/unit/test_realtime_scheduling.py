@@ -57,3 +57,50 @@ def test_a_refusal_is_a_warning_not_a_crash(monkeypatch, caplog):
     with caplog.at_level(logging.WARNING, logger="service.control.scheduling"):
         assert use_realtime_scheduling(10) is False
     assert "cannot use real-time scheduling" in caplog.text
+
+
+def test_the_short_slice_reaches_every_thread_without_privilege():
+    code = """
+import os, threading
+from service.control.scheduling import request_short_slice
+started = threading.Event(); done = threading.Event()
+worker = threading.Thread(target=lambda: (started.set(), done.wait(10))); worker.start(); started.wait(10)
+try:
+    os.setuid(65534)  # nobody: the slice must not need a privilege (skipped when not root)
+except PermissionError:
+    pass
+ok = request_short_slice(250)
+slices = set()
+for t in os.listdir('/proc/self/task'):
+    for line in open(f'/proc/self/task/{t}/sched'):
+        if line.startswith('se.slice'):
+            slices.add(int(line.split(':')[1]))
+policies = {os.sched_getscheduler(int(t)) for t in os.listdir('/proc/self/task')}
+done.set(); worker.join()
+print(ok, sorted(slices), sorted(policies))
+"""
+    ok, slices, policies = run_in_child(code).split(" ", 2)
+    if slices == "[]":
+        pytest.skip("this kernel does not show its scheduler slice (/proc/<pid>/sched has no se.slice)")
+    assert ok == "True"
+    assert slices == "[250000]"  # nanoseconds, on both threads
+    assert policies == f"[{os.SCHED_OTHER}]"  # still the ordinary policy
+
+
+def test_slice_config_bounds():
+    base = {"site": {"latitude_deg": 43.8, "longitude_deg": 125.3}}
+    assert ServiceConfig.model_validate(base).cycle.slice_us == 100.0
+    assert ServiceConfig.model_validate({**base, "cycle": {"slice_us": None}}).cycle.slice_us is None
+    with pytest.raises(Exception, match="greater than or equal to 100"):
+        ServiceConfig.model_validate({**base, "cycle": {"slice_us": 10}})
+
+
+def test_a_refused_slice_is_a_warning_not_a_crash(monkeypatch, caplog):
+    import platform
+
+    monkeypatch.setattr(platform, "machine", lambda: "vax")
+    from service.control.scheduling import request_short_slice
+
+    with caplog.at_level(logging.WARNING, logger="service.control.scheduling"):
+        assert request_short_slice(100) is False
+    assert "system call number is not known" in caplog.text
