@@ -1,4 +1,7 @@
-"""Round-trip time of an encoder read on each link: Modbus TCP, Modbus RTU over a pty, ASCII over a pty.
+"""Round-trip time of an encoder read, and of a control cycle's link work, on each link.
+
+Modbus TCP, Modbus RTU over a pty and ASCII over a pty; the cycle's work is timed two ways in
+turn, a separate read and command against one cycle transaction (function 23, ``CYC``).
 
     python bench/link.py [--json] [--reads N] [--in-process]
 
@@ -28,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drivers import open_mount  # noqa: E402
+from drivers.base import CommandKind, CycleCommand  # noqa: E402
 
 TRANSPORTS = ("modbus-tcp", "modbus-rtu", "serial")
 TARGET_P99_US = 2000.0
@@ -94,13 +98,21 @@ async def measure(url: str, reads: int, warmup: int = 100) -> dict:
             await mount.read_encoders()
             samples.append(time.perf_counter_ns() - t0)
         total_s = (time.perf_counter_ns() - start) / 1e9
-        # What a control cycle does on the link each tick: read, then command (here: hold still).
-        cycles = []
+        # What a control cycle does on the link each tick (here: hold still), both ways in turn
+        # so that both see the same machine: a read then a command, or one cycle transaction
+        # (function 23 / CYC) carrying the command.
+        cycles, exchanges = [], []
+        reading = await mount.read_encoders()
+        hold = CycleCommand(CommandKind.POSITION, reading.l_deg, reading.b_deg)
         for _ in range(min(reads, 1000)):
             t0 = time.perf_counter_ns()
             reading = await mount.read_encoders()
             await mount.command_position(reading.l_deg, reading.b_deg)
-            cycles.append(time.perf_counter_ns() - t0)
+            t1 = time.perf_counter_ns()
+            cycles.append(t1 - t0)
+            if mount.supports_exchange:
+                await mount.exchange(hold)
+                exchanges.append(time.perf_counter_ns() - t1)
     finally:
         await mount.close()
 
@@ -108,9 +120,13 @@ async def measure(url: str, reads: int, warmup: int = 100) -> dict:
         values = sorted(values)
         return round(values[min(len(values) - 1, int(p / 100.0 * len(values)))] / 1000.0, 1)
 
-    return {"reads": reads, "p50_us": pct(samples, 50), "p99_us": pct(samples, 99),
-            "max_us": round(max(samples) / 1000.0, 1), "reads_per_s": round(reads / total_s),
-            "read_command_p50_us": pct(cycles, 50), "read_command_p99_us": pct(cycles, 99)}
+    out = {"reads": reads, "p50_us": pct(samples, 50), "p99_us": pct(samples, 99),
+           "max_us": round(max(samples) / 1000.0, 1), "reads_per_s": round(reads / total_s),
+           "read_command_p50_us": pct(cycles, 50), "read_command_p99_us": pct(cycles, 99)}
+    if exchanges:
+        out |= {"exchange_p50_us": pct(exchanges, 50), "exchange_p99_us": pct(exchanges, 99),
+                "exchange_speedup_p50": round(pct(cycles, 50) / pct(exchanges, 50), 2)}
+    return out
 
 
 async def run_in_process(reads: int) -> dict:
@@ -130,7 +146,9 @@ async def run_in_process(reads: int) -> dict:
 def markdown(report: dict, reads: int) -> str:
     m = report["machine"]
     rows = "\n".join(f"| {name} | {r['p50_us']:.0f} | {r['p99_us']:.0f} | {r['max_us']:.0f} | {r['reads_per_s']} "
-                     f"| {r['read_command_p50_us']:.0f} / {r['read_command_p99_us']:.0f} |"
+                     f"| {r['read_command_p50_us']:.0f} / {r['read_command_p99_us']:.0f} "
+                     f"| {r.get('exchange_p50_us', float('nan')):.0f} / {r.get('exchange_p99_us', float('nan')):.0f} "
+                     f"| {r.get('exchange_speedup_p50', float('nan')):.2f} |"
                      for name, r in report["transports"].items())
     met = "met" if report["target"]["met"] else "**not met** in this run"
     return f"""## Link
@@ -142,11 +160,13 @@ simulator in a {report['simulator']}).
 Machine: {m['nproc']} cores (`nproc`), {m['cpu']}, Python {m['python']}, pymodbus {m['pymodbus']};
 1-minute load average {m['loadavg_1min']} when measured.
 
-| transport | p50 (us) | p99 (us) | max (us) | reads/s | read + command, p50 / p99 (us) |
-| --- | --- | --- | --- | --- | --- |
+| transport | p50 (us) | p99 (us) | max (us) | reads/s | read + command, p50 / p99 (us) | cycle transaction, p50 / p99 (us) | read + command / transaction (p50) |
+| --- | --- | --- | --- | --- | --- | --- | --- |
 {rows}
 
-The last column is one control-cycle's link work: `read_encoders()` then `command_position()`.
+"Read + command" is one control cycle's link work with separate requests: `read_encoders()`
+then `command_position()`; "cycle transaction" is the same work in one request, `exchange()`
+(Modbus function 23, the `CYC` line), timed in turn with it on the same link.
 
 Target Modbus TCP p99 < 2 ms: {met}."""
 
@@ -187,7 +207,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, r in results.items():
             print(f"{name:11s} p50 {r['p50_us']:8.1f} us   p99 {r['p99_us']:8.1f} us   max {r['max_us']:8.1f} us"
                   f"   {r['reads_per_s']:6d} reads/s   read+command p50 {r['read_command_p50_us']:.0f} us"
-                  f" p99 {r['read_command_p99_us']:.0f} us")
+                  f" p99 {r['read_command_p99_us']:.0f} us   transaction p50 {r.get('exchange_p50_us', 0):.0f} us"
+                  f" p99 {r.get('exchange_p99_us', 0):.0f} us ({r.get('exchange_speedup_p50', 0):.2f}x)")
         print(f"target Modbus TCP p99 < {TARGET_P99_US:g} us: {'met' if report['target']['met'] else 'NOT met'}")
     return 0
 
