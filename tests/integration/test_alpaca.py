@@ -218,7 +218,10 @@ def test_abort_stops_a_slew_and_tracking_carries_on_where_it_stopped(service, sc
     far_ra, far_dec = star_above_horizon(scope, -2.5, 20.0)
     scope.SlewToCoordinatesAsync(far_ra, far_dec)
     wait(lambda: scope.Slewing, "the slew to start", timeout_s=5.0, poll_s=0.02)
-    time.sleep(0.5)  # let it get going; the abort must stop it half-way
+    start_ra, start_dec = scope.RightAscension, scope.Declination
+    # Well under way (a degree), so the abort stops it half-way, not before it began.
+    wait(lambda: separation_arcsec(scope.RightAscension, scope.Declination, start_ra, start_dec) > 3600.0,
+         "the slew to get going", timeout_s=15.0, poll_s=0.02)
     scope.AbortSlew()
     wait(lambda: not scope.Slewing, "the abort to take effect", timeout_s=15.0)
     wait(lambda: scope.Tracking, "tracking to resume", timeout_s=15.0)
