@@ -96,14 +96,18 @@ def test_exchange_off_and_a_drive_without_it_keep_separate_requests(transport):
 
 
 # --- the drivers' bytes on the wire ---------------------------------------------------------
-def _capture_server(answer):
-    """A raw TCP server: ``answer(request_bytes) -> reply_bytes``; keeps every request it got."""
+def exchanges_on_the_wire(scheme: str, answer, read, commands) -> list[bytes]:
+    """Connect the driver for ``scheme`` to a raw TCP server, make one exchange per command.
+
+    The server answers each request with ``answer(request)`` (``read(reader)`` takes one
+    request off the socket); returns every request it received, the connection's first.
+    """
     received: list[bytes] = []
 
     async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
             while True:
-                request = await answer.read(reader)
+                request = await read(reader)
                 received.append(request)
                 writer.write(answer(request))
                 await writer.drain()
@@ -112,7 +116,27 @@ def _capture_server(answer):
         finally:
             writer.close()
 
-    return handle, received
+    async def main():
+        server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        mount = open_mount(f"{scheme}://127.0.0.1:{port}")
+        await mount.connect()
+        try:
+            assert mount.supports_exchange
+            for command in commands:
+                reading = await mount.exchange(command)
+                assert reading.device_time_s == 1.0
+        finally:
+            await mount.close()
+            server.close()
+            await server.wait_closed()
+
+    asyncio.run(main())
+    return received
+
+
+# 2**26 counts per turn: 45 deg is 0x00800000 counts, -22.5 deg is -0x00400000.
+TRACK = dict(l_deg=45.0, b_deg=-22.5, l_deg_s=0.004178, b_deg_s=-0.000015)
 
 
 def test_the_modbus_driver_sends_the_golden_function_23_request():
@@ -136,26 +160,7 @@ def test_the_modbus_driver_sends_the_golden_function_23_request():
         head = await reader.readexactly(6)
         return head + await reader.readexactly(int.from_bytes(head[4:6], "big"))
 
-    answer.read = read
-
-    async def main():
-        handle, received = _capture_server(answer)
-        server = await asyncio.start_server(handle, "127.0.0.1", 0)
-        port = server.sockets[0].getsockname()[1]
-        mount = open_mount(f"modbus-tcp://127.0.0.1:{port}")
-        await mount.connect()
-        try:
-            assert mount.supports_exchange
-            # 2**26 counts per turn: 45 deg is 0x00800000 counts, -22.5 deg is -0x00400000.
-            reading = await mount.exchange(CycleCommand(CommandKind.TRACK, 45.0, -22.5, 0.004178, -0.000015))
-            assert reading.device_time_s == 1.0
-        finally:
-            await mount.close()
-            server.close()
-            await server.wait_closed()
-        return received
-
-    received = asyncio.run(main())
+    received = exchanges_on_the_wire("modbus-tcp", answer, read, [CycleCommand(CommandKind.TRACK, **TRACK)])
     adu = received[-1]
     # MBAP: transaction id, protocol 0, length 1 + 30, unit 1; then the function-23 PDU.
     assert adu[2:7] == bytes.fromhex("0000" "001f" "01")
@@ -169,7 +174,7 @@ def test_the_serial_driver_sends_the_golden_cyc_line():
     from drivers.codec_common import EncoderBlock
 
     info = DeviceInfo("xymount", "SIM-XY", "1.0", 1 << 26, 1 << 26)
-    block = EncoderBlock(5, 6, 1_000_000, StatusFlag.READY, FaultCode.NONE, 0)
+    block = EncoderBlock(5, 6, 1_000_000, StatusFlag.READY, FaultCode.NONE, 0)  # device time 1 s
 
     def answer(line: bytes) -> bytes:
         request = sc.decode_request(line)
@@ -180,24 +185,6 @@ def test_the_serial_driver_sends_the_golden_cyc_line():
     async def read(reader):
         return await reader.readuntil(b"\n")
 
-    answer.read = read
-
-    async def main():
-        handle, received = _capture_server(answer)
-        server = await asyncio.start_server(handle, "127.0.0.1", 0)
-        port = server.sockets[0].getsockname()[1]
-        mount = open_mount(f"serial-tcp://127.0.0.1:{port}")
-        await mount.connect()
-        try:
-            assert mount.supports_exchange
-            await mount.exchange(CycleCommand(CommandKind.TRACK, 45.0, -22.5, 0.004178, -0.000015))
-            await mount.exchange(None)
-        finally:
-            await mount.close()
-            server.close()
-            await server.wait_closed()
-        return received
-
-    received = asyncio.run(main())
+    received = exchanges_on_the_wire("serial-tcp", answer, read, [CycleCommand(CommandKind.TRACK, **TRACK), None])
     # Tag 1 went with INFO at connect.
     assert received[1:] == [b"@2 CYC 5 8388608 -4194304 4178 -15*9D1E\r\n", sc.frame("@3 CYC 0 0 0 0 0")]
