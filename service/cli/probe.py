@@ -57,11 +57,22 @@ def run(args) -> int:
         info, enc, st = result["info"], result["encoders"], result["status"]
         print(f"device     {info['vendor']} {info['model']} firmware {info['firmware']} "
               f"(protocol {info['protocol_version']}), {result['url']}")
+        print(f"offers     {', '.join(info['capabilities']) or 'nothing beyond the basic commands'}")
         print(f"encoders   L = {enc['l_deg']:+.6f} deg   B = {enc['b_deg']:+.6f} deg"
               if enc is not None else f"encoders   not valid: {result['encoder_error']}")
         print(f"status     {', '.join(st['flags']) or 'none'}; fault {st['fault']}")
         print(f"clock      device time {st['device_time_s']:.3f} s, watchdog {st['heartbeat_timeout_s']:g} s")
     return 0
+
+
+def capability_names(bits: int) -> list[str]:
+    """The device's capability bits in words (docs/protocol.md, register 7 / INFO)."""
+    from drivers.base import CAPABILITY_CAMERA, CAPABILITY_EXCHANGE
+
+    names = [name for bit, name in ((CAPABILITY_CAMERA, "star camera"),
+                                    (CAPABILITY_EXCHANGE, "one-transaction cycle")) if bits & bit]
+    unknown = bits & ~(CAPABILITY_CAMERA | CAPABILITY_EXCHANGE)
+    return names + ([f"unknown bits 0x{unknown:04X}"] if unknown else [])
 
 
 async def probe(url: str, timeout_s: float) -> dict:
@@ -94,7 +105,8 @@ async def probe(url: str, timeout_s: float) -> dict:
             "url": base_url,
             "info": {"vendor": info.vendor, "model": info.model, "firmware": info.firmware,
                      "protocol_version": info.protocol_version,
-                     "counts_per_rev_l": info.counts_per_rev_l, "counts_per_rev_b": info.counts_per_rev_b},
+                     "counts_per_rev_l": info.counts_per_rev_l, "counts_per_rev_b": info.counts_per_rev_b,
+                     "capabilities": capability_names(mount.capabilities)},
             "encoders": encoders,
             "encoder_error": encoder_error,
             "status": {"flags": [f.name for f in type(status.status) if f and f in status.status],

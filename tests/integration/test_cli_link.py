@@ -74,6 +74,7 @@ def test_probe_reads_the_simulator_over_every_link(simulator):
     assert result.returncode == 0, result.stderr
     data = json.loads(result.stdout)
     assert data["info"]["vendor"] == "xymount" and data["info"]["counts_per_rev_l"] == 1 << 26
+    assert data["info"]["capabilities"] == ["star camera", "one-transaction cycle"]
     assert (data["encoders"]["l_deg"], data["encoders"]["b_deg"]) == (0.0, 0.0)
     assert "READY" in data["status"]["flags"] and data["status"]["fault"] == "NONE"
     assert data["status"]["device_time_s"] > 0  # the clock runs (twice real time)
@@ -83,6 +84,7 @@ def test_probe_reads_the_simulator_over_every_link(simulator):
         assert text.returncode == 0, text.stderr
         assert "encoders   L = +0.000000 deg   B = +0.000000 deg" in text.stdout
         assert "fault NONE" in text.stdout
+        assert "offers     star camera, one-transaction cycle" in text.stdout
 
 
 def _one_line_failure(result: subprocess.CompletedProcess, elapsed_s: float, limit_s: float) -> str:
