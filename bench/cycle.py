@@ -16,7 +16,10 @@ and, after a warm-up, measures each scenario for ``--duration`` seconds at 100 H
 * ``d``: two busy-loop processes saturating both cores, once with ordinary scheduling and once
   with ``cycle.realtime_priority`` (a second ``serve`` with that configuration);
 * ``c-default-slice``: c again, on a ``serve`` whose controller keeps the kernel's default
-  scheduler slice (``cycle.slice_us: null``): what the short slice of the default buys.
+  scheduler slice (``cycle.slice_us: null``): what the short slice of the default buys;
+* ``baseline-cpu-latency-0``, ``c-cpu-latency-0``: baseline and c on a ``serve`` whose
+  controller holds the CPUs' wake-up latency at 0 (``cycle.cpu_wakeup_latency_us``, root only):
+  idle CPUs poll instead of sleeping, or in a virtual machine being halted.
 
 The cycle's numbers come from the service itself: ``GET /metrics`` before and after the window
 (the lateness histogram and the counters, so every cycle of the window counts, and none from
@@ -270,6 +273,7 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
             "fault_reason": status["fault"], "load_average_1min": max(load_before, load_average()),
             "realtime_priority": (status.get("controller") or {}).get("process", {}).get("realtime_priority"),
             "slice_us": (status.get("controller") or {}).get("process", {}).get("slice_us"),
+            "cpu_wakeup_latency_us": (status.get("controller") or {}).get("process", {}).get("cpu_wakeup_latency_us"),
             "one_transaction": status["link"].get("one_transaction")}
     flooders = [r for r in results if "rps" in r]
     if flooders:
@@ -289,6 +293,8 @@ def main(argv=None) -> int:
     parser.add_argument("--realtime-priority", type=int, default=20, help="cycle.realtime_priority for d")
     parser.add_argument("--no-compare-slice", dest="compare_slice", action="store_false",
                         help="skip c-default-slice: c again with the kernel's default scheduler slice")
+    parser.add_argument("--no-compare-latency", dest="compare_latency", action="store_false",
+                        help="skip baseline and c again with cycle.cpu_wakeup_latency_us 0 (needs root)")
     args = parser.parse_args(argv)
     kinds = args.scenarios.split(",")
     runs = []
@@ -306,6 +312,9 @@ def main(argv=None) -> int:
             plan += [("d-ordinary", "d", None), ("d", "d", {"realtime_priority": args.realtime_priority})]
         if "c" in kinds and args.compare_slice:
             plan += [("c-default-slice", "c", {"slice_us": None})]
+        if args.compare_latency:
+            held = {"cpu_wakeup_latency_us": 0}
+            plan += [(f"{k}-cpu-latency-0", k, held) for k in ("baseline", "c") if k in kinds]
         serve, serve_config = None, None
         try:
             for kind, load, cycle_config in plan:

@@ -192,6 +192,11 @@ class CycleConfig(_Strict):
         description="ask the Linux fair scheduler (EEVDF) for time slices this short for the controller, so "
                     "its timer wake-ups run ahead of busy processes (no privilege needed, its CPU share is "
                     "unchanged; none: the kernel's default slice)")
+    cpu_wakeup_latency_us: int | None = Field(
+        default=None, ge=0, le=1000000,
+        description="hold every CPU to this wake-up latency while the controller runs (PM QoS, "
+                    "/dev/cpu_dma_latency; 0: idle CPUs poll instead of sleeping, which costs power); "
+                    "none: leave the CPUs' idle states alone.  Needs root; refused, the controller warns")
     cpu: int | None = Field(
         default=None, ge=0, le=1023,
         description="pin the controller process to this CPU (none: any CPU); the API process is not pinned")

@@ -122,6 +122,38 @@ def request_short_slice(slice_us: float) -> bool:
     return True
 
 
+_held_latency_fds: list[int] = []  # open for the life of the process: closing one drops its request
+
+
+def hold_cpu_wakeup_latency(latency_us: int) -> bool:
+    """Ask the kernel (PM QoS, ``/dev/cpu_dma_latency``) to keep every CPU able to wake within this.
+
+    An idle CPU goes into a sleep state it takes time to leave; in a virtual machine an idle
+    virtual CPU is halted, and the host must schedule it again before the cycle's timer can run.
+    Both show up as late ticks on a quiet machine (measured here: p99 1-3 ms with nothing
+    running, 0.2 ms with the request held).  With 0 the CPUs poll instead of sleeping, so they
+    use power (a virtual machine's CPUs stay busy on the host): meant for a computer that runs the
+    mount.  The request lasts while the file stays open, i.e. for the life of the process.  Needs
+    root (or write access to the device); refused, it warns.
+    """
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+    except OSError as exc:
+        log.warning("cannot hold the CPU wake-up latency at %d us (/dev/cpu_dma_latency: %s); idle CPUs may "
+                    "sleep deeply and wake the cycle late (run as root or grant write access)", latency_us,
+                    exc.strerror or exc)
+        return False
+    try:
+        os.write(fd, int(latency_us).to_bytes(4, sys.byteorder, signed=True))
+    except OSError as exc:
+        os.close(fd)
+        log.warning("cannot hold the CPU wake-up latency at %d us: %s", latency_us, exc.strerror or exc)
+        return False
+    _held_latency_fds.append(fd)
+    log.info("the CPUs are held to a wake-up latency of %d us while the controller runs", latency_us)
+    return True
+
+
 def lock_memory() -> bool:
     """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page of the controller is ever swapped out.
 
@@ -151,7 +183,8 @@ def tune_process(cycle_config) -> dict:
       the collector's reach keeps full collections, which would otherwise scan it all, short.
     * switch interval 1 ms: another thread (there are few) hands the interpreter back quickly.
     * ``cycle.cpu``: pin to that CPU; ``cycle.realtime_priority``: SCHED_FIFO at that priority;
-      ``cycle.lock_memory``: mlockall.
+      ``cycle.lock_memory``: mlockall; ``cycle.slice_us``: a short fair-scheduler slice;
+      ``cycle.cpu_wakeup_latency_us``: hold the CPUs' wake-up latency (PM QoS).
     """
     gc.collect()
     gc.freeze()
@@ -163,6 +196,9 @@ def tune_process(cycle_config) -> dict:
         achieved["cpu"] = cpu
     if getattr(cycle_config, "lock_memory", False):
         achieved["memory_locked"] = lock_memory()
+    latency_us = getattr(cycle_config, "cpu_wakeup_latency_us", None)
+    achieved["cpu_wakeup_latency_us"] = (latency_us if latency_us is not None and hold_cpu_wakeup_latency(latency_us)
+                                         else None)
     slice_us = getattr(cycle_config, "slice_us", None)
     achieved["slice_us"] = slice_us if slice_us and request_short_slice(slice_us) else None
     priority = getattr(cycle_config, "realtime_priority", 0)

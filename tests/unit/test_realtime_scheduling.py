@@ -104,3 +104,35 @@ def test_a_refused_slice_is_a_warning_not_a_crash(monkeypatch, caplog):
     with caplog.at_level(logging.WARNING, logger="service.control.scheduling"):
         assert request_short_slice(100) is False
     assert "system call number is not known" in caplog.text
+
+
+def test_the_cpu_wakeup_latency_is_held_while_the_process_lives():
+    if not os.access("/dev/cpu_dma_latency", os.W_OK):
+        pytest.skip("/dev/cpu_dma_latency is not writable here (needs root)")
+
+    def current() -> int:
+        with open("/dev/cpu_dma_latency", "rb") as f:
+            return int.from_bytes(f.read(4), "little", signed=True)
+
+    before = current()
+    code = """
+import sys
+from service.control.scheduling import hold_cpu_wakeup_latency
+ok = hold_cpu_wakeup_latency(7)
+print(ok, int.from_bytes(open('/dev/cpu_dma_latency', 'rb').read(4), 'little', signed=True))
+"""
+    ok, during = run_in_child(code).split()
+    assert ok == "True" and int(during) == min(7, before)
+    assert current() == before  # the request ended with the process
+
+
+def test_a_refused_wakeup_latency_is_a_warning(monkeypatch, caplog):
+    from service.control import scheduling
+
+    def refuse(*_args):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(scheduling.os, "open", refuse)
+    with caplog.at_level(logging.WARNING, logger="service.control.scheduling"):
+        assert scheduling.hold_cpu_wakeup_latency(0) is False
+    assert "cannot hold the CPU wake-up latency" in caplog.text
