@@ -17,6 +17,8 @@ and, after a warm-up, measures each scenario for ``--duration`` seconds at 100 H
   with ``cycle.realtime_priority`` (a second ``serve`` with that configuration);
 * ``c-default-slice``: c again, on a ``serve`` whose controller keeps the kernel's default
   scheduler slice (``cycle.slice_us: null``): what the short slice of the default buys;
+* ``c-realtime``: c with ``cycle.realtime_priority``, to tell the scheduler's part of c's
+  lateness from the kernel's own;
 * ``baseline-cpu-latency-0``, ``c-cpu-latency-0``: baseline and c on a ``serve`` whose
   controller holds the CPUs' wake-up latency at 0 (``cycle.cpu_wakeup_latency_us``, root only):
   idle CPUs poll instead of sleeping, or in a virtual machine being halted.
@@ -312,6 +314,10 @@ def main(argv=None) -> int:
             plan += [("d-ordinary", "d", None), ("d", "d", {"realtime_priority": args.realtime_priority})]
         if "c" in kinds and args.compare_slice:
             plan += [("c-default-slice", "c", {"slice_us": None})]
+        if "c" in kinds and "d" in kinds:
+            # c under real-time scheduling: what is left is the kernel's own (sections it does
+            # not preempt, the host's scheduling of the virtual CPUs), not the scheduler policy.
+            plan += [("c-realtime", "c", {"realtime_priority": args.realtime_priority})]
         if args.compare_latency:
             held = {"cpu_wakeup_latency_us": 0}
             plan += [(f"{k}-cpu-latency-0", k, held) for k in ("baseline", "c") if k in kinds]
