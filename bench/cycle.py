@@ -312,12 +312,12 @@ def main(argv=None) -> int:
         plan = [(k, k, None) for k in kinds if k in ("baseline", "a", "b", "c")]
         if "d" in kinds:
             plan += [("d-ordinary", "d", None), ("d", "d", {"realtime_priority": args.realtime_priority})]
-        if "c" in kinds and args.compare_slice:
-            plan += [("c-default-slice", "c", {"slice_us": None})]
-        if "c" in kinds and "d" in kinds:
+        if "c" in kinds:
             # c under real-time scheduling: what is left is the kernel's own (sections it does
             # not preempt, the host's scheduling of the virtual CPUs), not the scheduler policy.
             plan += [("c-realtime", "c", {"realtime_priority": args.realtime_priority})]
+        if "c" in kinds and args.compare_slice:
+            plan += [("c-default-slice", "c", {"slice_us": None})]
         if args.compare_latency:
             held = {"cpu_wakeup_latency_us": 0}
             plan += [(f"{k}-cpu-latency-0", k, held) for k in ("baseline", "c") if k in kinds]
