@@ -57,10 +57,13 @@ CONTROLLER_PRIORITY = 20
 
 
 def service_config(data_dir, **sections) -> ServiceConfig:
+    # The tests run at any hour on today's real sky, and a fixed slew whose path passes the Sun
+    # would be refused at some hours: they declare a solar filter.  The Sun rule has tests of its
+    # own (tests/unit/test_mount_kinds.py); a test of it here gives limits.solar_filter false.
     data = {"site": SITE, "data_dir": str(data_dir), "server": {"host": "127.0.0.1", "port": 0},
-            "cycle": {"realtime_priority": CONTROLLER_PRIORITY}}
+            "cycle": {"realtime_priority": CONTROLLER_PRIORITY}, "limits": {"solar_filter": True}}
     for key, value in sections.items():
-        data[key] = data.get(key, {}) | value if key == "cycle" else value
+        data[key] = data.get(key, {}) | value if key in ("cycle", "limits") else value
     return ServiceConfig.model_validate(data)
 
 

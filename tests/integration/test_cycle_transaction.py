@@ -30,6 +30,7 @@ def config() -> ServiceConfig:
         # A patient link: this test counts requests, it does not time them.
         "link": {"timeout_s": 1.0},
         "cycle": {"rate_hz": 100.0},
+        "limits": {"solar_filter": True},  # the real sky at any hour: the Sun rule has tests of its own
     })
 
 

@@ -35,8 +35,9 @@ CSV = "l_deg,b_deg,dl_arcsec,db_arcsec\n" + "".join(
 
 
 def serve(tmp_path, **sections):
+    # A declared solar filter: the slews here go near the zenith of the real sky at any hour.
     data = {"site": {"latitude_deg": 40.0, "longitude_deg": 10.0, "dut1_s": 0.0},
-            "data_dir": str(tmp_path / "data")} | sections
+            "data_dir": str(tmp_path / "data"), "limits": {"solar_filter": True}} | sections
     return FakeMountService(ServiceConfig.model_validate(data), FakeMount(), token=TOKEN)
 
 

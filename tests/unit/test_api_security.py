@@ -19,7 +19,8 @@ TOKEN = "unit-test-token-abcdefghijkl"
 @pytest.fixture()
 def client(tmp_path):
     config = ServiceConfig.model_validate({"site": {"latitude_deg": 40.0, "longitude_deg": 10.0, "dut1_s": 0.0},
-                                           "data_dir": str(tmp_path), "api": {"auth_failures_per_minute": 1000}})
+                                           "data_dir": str(tmp_path), "api": {"auth_failures_per_minute": 1000},
+                                           "limits": {"solar_filter": True}})  # slews on the real sky, any hour
     mount = FakeMount()
 
     served = FakeMountService(config, mount, token=TOKEN)

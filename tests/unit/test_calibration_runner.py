@@ -32,7 +32,7 @@ def make_config() -> ServiceConfig:
     """Fast axes (the fake mount follows any command at once), so a star takes a second or less."""
     axis = {"max_rate_deg_s": 100.0, "max_accel_deg_s2": 1000.0}
     return ServiceConfig.model_validate({
-        "site": SITE, "cycle": {"rate_hz": 200.0},
+        "site": SITE, "cycle": {"rate_hz": 200.0}, "limits": {"solar_filter": True},  # any hour of the real sky
         "axes": {"L": {"min_deg": -95, "max_deg": 95, **axis}, "B": {"min_deg": -85, "max_deg": 85, **axis}}})
 
 

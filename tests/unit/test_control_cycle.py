@@ -24,6 +24,9 @@ def make_config(**cycle) -> ServiceConfig:
         "axes": {"L": {"min_deg": -95, "max_deg": 95, "max_rate_deg_s": 20.0, "max_accel_deg_s2": 40.0},
                  "B": {"min_deg": -85, "max_deg": 85, "max_rate_deg_s": 20.0, "max_accel_deg_s2": 40.0}},
         "cycle": {"rate_hz": 200.0, **cycle},
+        # The wall clock's real sky: a declared filter keeps the Sun rule (tested in
+        # test_mount_kinds.py) from refusing these slews at the hours the Sun is near them.
+        "limits": {"solar_filter": True},
     })
 
 

@@ -17,7 +17,8 @@ TOKEN = "metrics-test-token-0123456789"
 @pytest.fixture()
 def served(tmp_path):
     config = ServiceConfig.model_validate({"site": {"latitude_deg": 40.0, "longitude_deg": 10.0, "dut1_s": 0.0},
-                                           "data_dir": str(tmp_path)})
+                                           "data_dir": str(tmp_path),
+                                           "limits": {"solar_filter": True}})  # a slew on the real sky, any hour
     service = FakeMountService(config, FakeMount(), token=TOKEN)
     try:
         yield service
