@@ -60,6 +60,9 @@ REQUEST_TIMEOUT_S = 3.0
 #: can still follow a moving target (sidereal rates are far below 5% of any slew rate).
 COORDINATION_FLOOR = 0.05
 STATUS_CACHE_S = 0.1  # the cycle statistics in GET /status are at most this old
+#: A star measurement, half-way through a hold, needs the command to have gone out at least this
+#: part of a period before (a cycle the machine ran late leaves less: it waits for the next one).
+MIN_SETTLE_PERIODS = 0.3
 
 
 class ParkPosition(FixedLB):
@@ -229,6 +232,7 @@ class Controller:
         self._velocity_deg_s = (0.0, 0.0)  # of the encoders, from the last two good readings
         self._read_bad = False  # this cycle's reading did not come (debounce)
         self._exchanged = False  # this cycle's reading came in a cycle transaction
+        self._command_mono = -math.inf  # time.monotonic() when the last position command went out
         self._read_link_failed = False  # ... because of a link error
         self._prev_demand_utc = 0.0
         self._profile_l = AxisProfile(config.axes.L.max_rate_deg_s, config.axes.L.max_accel_deg_s2)
@@ -380,6 +384,7 @@ class Controller:
                 self._setpoint_ref = self._sent_ref
                 if pending is not None:
                     self._sent_ref = pending[1]
+                    self._command_mono = time.monotonic()
             else:
                 reading = await self.mount.read_encoders()
         except DeviceFaultError as exc:
@@ -567,6 +572,7 @@ class Controller:
                 await self.mount.command_track(sp_l - vl * lead, sp_b - vb * lead, vl, vb)
             else:
                 await self.mount.command_position(sp_l, sp_b)
+                self._command_mono = time.monotonic()
         except DeviceFaultError as exc:
             await self._enter_fault(f"drive fault: {exc}")
             return
@@ -854,11 +860,18 @@ class Controller:
         before and after the exposure agree and the exposure sees no tracking lag.  Nothing else
         talks to the device meanwhile: this runs in the cycle's own task.
         """
+        period = self.period_s
+        at = deadline_s + 0.45 * period  # half-way through the hold, where the setpoints aim
+        if self._command_mono > at - MIN_SETTLE_PERIODS * period:
+            # The machine ran this cycle late: its command went out too near that moment for the
+            # axis to have reached it and be still.  Measure after the next cycle instead.
+            self.metrics.measurements_deferred += 1
+            return
         requests, self._measurements = self._measurements, []
         if self._pending is not None and self._pending[0].kind is CommandKind.TRACK:
             # A kept trajectory refers to the last latch, and the measurement latches again.
             self._pending = None
-        delay = deadline_s + 0.45 * self.period_s - time.monotonic()
+        delay = at - time.monotonic()
         if delay > 0.0:
             await asyncio.sleep(delay)
         for request in requests:

@@ -57,6 +57,7 @@ class CycleMetrics:
         self.link_errors = 0
         self.stale_readings = 0
         self.extrapolated_readings = 0  # cycles run on a reading extrapolated from the last good one
+        self.measurements_deferred = 0  # star measurements put off to the next cycle (a late cycle)
         self.model_swaps = 0
         self.lateness = Ring()
         self.stages = {name: Ring() for name in STAGES}
@@ -83,6 +84,7 @@ class CycleMetrics:
             "link_errors": self.link_errors,
             "stale_readings": self.stale_readings,
             "extrapolated_readings": self.extrapolated_readings,
+            "measurements_deferred": self.measurements_deferred,
             "model_swaps": self.model_swaps,
             "stages": {name: ring.summary_us() for name, ring in self.stages.items()},
             "following_error": self.following.summary("arcsec"),

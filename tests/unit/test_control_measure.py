@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from types import SimpleNamespace
 
 import pytest
 
@@ -131,4 +132,23 @@ def test_measure_star_without_a_camera_says_so():
         finally:
             await ctl.close()
 
+    asyncio.run(main())
+
+
+def test_a_measurement_after_a_late_cycle_waits_for_the_next_one():
+    """A command sent too near the next tick is not held long enough: measure a cycle later."""
+    async def main():
+        mount = CameraFakeMount()
+        ctl = _controller(mount)
+        future = asyncio.get_running_loop().create_future()
+        ctl._measurements.append(SimpleNamespace(payload=(None, True), future=future))
+        period = ctl.period_s
+        now = time.monotonic()
+        # The tick was due 0.3 periods ago and its command went out just now: the half-way point
+        # is only 0.15 periods away, too soon for the axis to be still on the new setpoint.
+        ctl._command_mono = now
+        await ctl._measure_between_cycles(now - 0.3 * period)
+        assert ctl.metrics.measurements_deferred == 1
+        assert len(ctl._measurements) == 1 and not future.done()  # still waiting, for the next cycle
+        assert mount.calls == []  # nothing was read or exposed
     asyncio.run(main())
