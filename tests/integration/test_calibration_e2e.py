@@ -33,7 +33,11 @@ from tests.service_harness import RunningService
 
 pytestmark = pytest.mark.slow
 
-SPEED = 60.0  # simulated seconds per real second
+# Simulated seconds per real second.  Each position command holds for SPEED x 10 ms of sky time,
+# so a millisecond of the machine's timing jitter puts an exposure SPEED x 15 mas off the star:
+# at 60x a noisy host (1-3 ms p99 wake-ups) pushed the offsets past the limits below; at 20x
+# the same jitter costs a third of that.
+SPEED = 20.0
 NOISE_ARCSEC = 1.0
 TUBE_FLEXURE_ARCSEC = 20.0
 N_STARS = 46
