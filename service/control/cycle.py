@@ -61,8 +61,11 @@ REQUEST_TIMEOUT_S = 3.0
 COORDINATION_FLOOR = 0.05
 STATUS_CACHE_S = 0.1  # the cycle statistics in GET /status are at most this old
 #: A star measurement, half-way through a hold, needs the command to have gone out at least this
-#: part of a period before (a cycle the machine ran late leaves less: it waits for the next one).
+#: part of a period before, for the axis to have reached it and be still.  After a cycle the
+#: machine ran late it waits that long; if that is past LATEST_MEASURE_PERIODS into the period
+#: (the next tick is near), it waits for the next cycle.
 MIN_SETTLE_PERIODS = 0.3
+LATEST_MEASURE_PERIODS = 0.75
 
 
 class ParkPosition(FixedLB):
@@ -861,10 +864,13 @@ class Controller:
         talks to the device meanwhile: this runs in the cycle's own task.
         """
         period = self.period_s
-        at = deadline_s + 0.45 * period  # half-way through the hold, where the setpoints aim
-        if self._command_mono > at - MIN_SETTLE_PERIODS * period:
-            # The machine ran this cycle late: its command went out too near that moment for the
-            # axis to have reached it and be still.  Measure after the next cycle instead.
+        # Half-way through the hold, where the setpoints aim; later if the machine ran this cycle
+        # late and its command went out too near that moment for the axis to be still by then.
+        # Measuring a little later costs nothing: the encoders are read at the exposure and the
+        # star's place is computed for that instant, so only the stillness of the axis matters.
+        at = max(deadline_s + 0.45 * period, self._command_mono + MIN_SETTLE_PERIODS * period)
+        if at > deadline_s + LATEST_MEASURE_PERIODS * period:
+            # So late that the next tick is near: measure after the next cycle instead.
             self.metrics.measurements_deferred += 1
             return
         requests, self._measurements = self._measurements, []

@@ -135,8 +135,47 @@ def test_measure_star_without_a_camera_says_so():
     asyncio.run(main())
 
 
-def test_a_measurement_after_a_late_cycle_waits_for_the_next_one():
-    """A command sent too near the next tick is not held long enough: measure a cycle later."""
+def _track_a_star(ctl):
+    """Start ``ctl`` and have it tracking a star on target."""
+    async def go():
+        await ctl.start()
+        star = _visible_star()
+        await ctl.track(star.ra_deg, star.dec_deg, name=star.name)
+        await until(ctl, lambda: ctl.sm.state is State.TRACKING and ctl.on_target)
+    return go()
+
+
+def test_a_measurement_after_a_late_cycle_waits_for_the_axis_to_settle():
+    """A command sent late is measured 0.3 periods after it went out, not at the half-way point."""
+    async def main():
+        mount = CameraFakeMount()
+        ctl = _controller(mount)
+        await _track_a_star(ctl)
+        try:
+            # Pause the cycle (the mount stays TRACKING the star): the test plays the cycle's task.
+            task, ctl._task = ctl._task, None
+            ctl._closing = True
+            await task
+            future = asyncio.get_running_loop().create_future()
+            ctl._measurements.append(SimpleNamespace(payload=(None, True), future=future))
+            period = ctl.period_s
+            now = time.monotonic()
+            # The tick was due 0.3 periods ago and its command went out just now: the half-way
+            # point is only 0.15 periods away, too soon for the axis to be still on the setpoint.
+            ctl._command_mono = now
+            del mount.calls[:]
+            await ctl._measure_between_cycles(now - 0.3 * period)
+            assert ctl.metrics.measurements_deferred == 0
+            assert future.done() and future.result().camera is not None
+            first_read = mount.calls[0]
+            assert first_read[0] == "read" and first_read[1] >= now + 0.3 * period
+        finally:
+            await ctl.close()
+    asyncio.run(main())
+
+
+def test_a_measurement_after_a_very_late_cycle_waits_for_the_next_one():
+    """A command sent so late that settling would run into the next tick: measure a cycle later."""
     async def main():
         mount = CameraFakeMount()
         ctl = _controller(mount)
@@ -144,10 +183,9 @@ def test_a_measurement_after_a_late_cycle_waits_for_the_next_one():
         ctl._measurements.append(SimpleNamespace(payload=(None, True), future=future))
         period = ctl.period_s
         now = time.monotonic()
-        # The tick was due 0.3 periods ago and its command went out just now: the half-way point
-        # is only 0.15 periods away, too soon for the axis to be still on the new setpoint.
+        # Due 0.5 periods ago, command just now: settled only 0.8 periods into the cycle.
         ctl._command_mono = now
-        await ctl._measure_between_cycles(now - 0.3 * period)
+        await ctl._measure_between_cycles(now - 0.5 * period)
         assert ctl.metrics.measurements_deferred == 1
         assert len(ctl._measurements) == 1 and not future.done()  # still waiting, for the next cycle
         assert mount.calls == []  # nothing was read or exposed
