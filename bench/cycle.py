@@ -19,6 +19,11 @@ and, after a warm-up, measures each scenario for ``--duration`` seconds at 100 H
   scheduler slice (``cycle.slice_us: null``): what the short slice of the default buys;
 * ``c-realtime``: c with ``cycle.realtime_priority``, to tell the scheduler's part of c's
   lateness from the kernel's own;
+* ``c-api-nice-0``: c again, on a ``serve`` whose API process keeps the ordinary nice value
+  (``api.nice: 0``) instead of stepping back to 5: what the nice value buys;
+* ``c-analysis-threads-cores``: c again, on a ``serve`` whose analyses may use one linear
+  algebra (BLAS) thread per core (``api.analysis_blas_threads``), the library's own default,
+  instead of one: what holding the analyses to one thread buys;
 * ``baseline-cpu-latency-0``, ``c-cpu-latency-0``: baseline and c on a ``serve`` whose
   controller holds the CPUs' wake-up latency at 0 (``cycle.cpu_wakeup_latency_us``, root only):
   idle CPUs poll instead of sleeping, or in a virtual machine being halted.
@@ -295,6 +300,10 @@ def main(argv=None) -> int:
     parser.add_argument("--realtime-priority", type=int, default=20, help="cycle.realtime_priority for d")
     parser.add_argument("--no-compare-slice", dest="compare_slice", action="store_false",
                         help="skip c-default-slice: c again with the kernel's default scheduler slice")
+    parser.add_argument("--no-compare-nice", dest="compare_nice", action="store_false",
+                        help="skip c-api-nice-0: c again with the API process at nice 0 (api.nice)")
+    parser.add_argument("--no-compare-analysis-threads", dest="compare_analysis_threads", action="store_false",
+                        help="skip c-analysis-threads-cores: c again with one BLAS thread per core for the analyses")
     parser.add_argument("--no-compare-latency", dest="compare_latency", action="store_false",
                         help="skip baseline and c again with cycle.cpu_wakeup_latency_us 0 (needs root)")
     args = parser.parse_args(argv)
@@ -307,28 +316,34 @@ def main(argv=None) -> int:
 
         from service.config import SIMULATOR_SITE
 
-        # (name, load, cycle configuration or None for the defaults): runs with a configuration
-        # of their own get a serve of their own, started after the default one's runs.
+        # (name, load, configuration sections or None for the defaults): runs with a
+        # configuration of their own get a serve of their own, started after the default one's.
         plan = [(k, k, None) for k in kinds if k in ("baseline", "a", "b", "c")]
         if "d" in kinds:
-            plan += [("d-ordinary", "d", None), ("d", "d", {"realtime_priority": args.realtime_priority})]
+            plan += [("d-ordinary", "d", None), ("d", "d", {"cycle": {"realtime_priority": args.realtime_priority}})]
         if "c" in kinds:
             # c under real-time scheduling: what is left is the kernel's own (sections it does
             # not preempt, the host's scheduling of the virtual CPUs), not the scheduler policy.
-            plan += [("c-realtime", "c", {"realtime_priority": args.realtime_priority})]
+            plan += [("c-realtime", "c", {"cycle": {"realtime_priority": args.realtime_priority}})]
         if "c" in kinds and args.compare_slice:
-            plan += [("c-default-slice", "c", {"slice_us": None})]
+            plan += [("c-default-slice", "c", {"cycle": {"slice_us": None}})]
+        if "c" in kinds and args.compare_nice:
+            # The API process at the ordinary nice value, like the cycle.
+            plan += [("c-api-nice-0", "c", {"api": {"nice": 0}})]
+        if "c" in kinds and args.compare_analysis_threads:
+            # The linear algebra library's own choice: one thread per core, spinning between calls.
+            plan += [("c-analysis-threads-cores", "c", {"api": {"analysis_blas_threads": os.cpu_count() or 1}})]
         if args.compare_latency:
-            held = {"cpu_wakeup_latency_us": 0}
+            held = {"cycle": {"cpu_wakeup_latency_us": 0}}
             plan += [(f"{k}-cpu-latency-0", k, held) for k in ("baseline", "c") if k in kinds]
         serve, serve_config = None, None
         try:
-            for kind, load, cycle_config in plan:
-                if serve is None or cycle_config != serve_config:
+            for kind, load, overrides in plan:
+                if serve is None or overrides != serve_config:
                     if serve is not None:
                         serve.stop()
-                    serve_config = cycle_config
-                    config = None if cycle_config is None else {"site": SIMULATOR_SITE, "cycle": cycle_config}
+                    serve_config = overrides
+                    config = None if overrides is None else {"site": SIMULATOR_SITE, **overrides}
                     serve = Serve(tmp / f"data-{kind}", config)
                     with httpx.Client(base_url=serve.url + "/api/v1", timeout=30,
                                       headers={"Authorization": f"Bearer {serve.token}"}) as http:
@@ -344,6 +359,7 @@ def main(argv=None) -> int:
                 result = measure(serve, "none" if load in ("baseline", "d") else load, args.duration, files,
                                  busy=load == "d")
                 result["scenario"] = kind
+                result["configuration"] = overrides or {}
                 runs.append(result)
                 if not args.json:
                     p99 = result.get("lateness_p99_us")

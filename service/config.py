@@ -227,6 +227,14 @@ class ApiConfig(_Strict):
     max_json_depth: int = Field(default=32, ge=4, le=200, description="deepest nesting of a JSON body")
     max_concurrent_analyses: int = Field(default=2, ge=1, le=64,
                                          description="fits, suggestions, diagnoses at once; beyond: 429")
+    nice: int = Field(
+        default=5, ge=0, le=19,
+        description="nice value of the API process, set once it has started the controller and the drive: "
+                    "the command cycle gets the CPU first when both want it (docs/service.md)")
+    analysis_blas_threads: int = Field(
+        default=1, ge=1, le=256,
+        description="threads the linear algebra library may use for one fit or diagnosis; 1 leaves the "
+                    "other cores to the command cycle and the drive link (docs/service.md)")
     analysis_retry_after_s: float = Field(default=5.0, ge=1.0, le=3600.0,
                                           description="the Retry-After of a 429 for a busy analysis")
     auth_failures_per_minute: int = Field(default=30, ge=1, le=100000,

@@ -35,12 +35,14 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from service.config import load_config
     from service.control.process import default_socket_path
+    from service.control.scheduling import keep_running_in_the_background
     from service.control.server import run_controller
 
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(levelname)s controller %(name)s: %(message)s")
     if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
         logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+    keep_running_in_the_background()  # serve starts it in a process group of its own
     config = load_config(args.config)
     socket_path = args.socket or str(default_socket_path(config.data_dir))
     run_controller(config, socket_path, device_clock=args.device_clock, epoch_unix_s=args.epoch_unix_s,

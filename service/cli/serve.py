@@ -166,12 +166,14 @@ class SimulatorProcess:
             os.unlink(path)
 
     def _start(self, sim_config_path: str | None, timeout_s: float) -> "SimulatorProcess":
+        from service.control.scheduling import CHILD_PROCESS_OPTIONS
+
         cmd = [sys.executable, "-m", "service.cli", "simulator", "--modbus-tcp", "127.0.0.1:0",
                "--speed", repr(self.speed)]
         if sim_config_path:
             cmd += ["--config", str(sim_config_path)]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
-                                     start_new_session=True)
+                                     **CHILD_PROCESS_OPTIONS)
         if self.realtime_priority:
             # A drive answers from a processor of its own: with cycle.realtime_priority the
             # simulated one gets the next best thing, SCHED_FIFO (where permitted).
@@ -346,10 +348,13 @@ def run(args) -> int:
 
     from service.api.app import create_app
     from service.control.process import ControllerProcess, controller_answers, default_socket_path
+    from service.control.scheduling import limit_blas_threads, lower_priority
     from service.telescope.sockets import bind_protocol_sockets
 
     config, token, generated, simulator = build(args)
     check_data_dir(config)
+    # This process stays ordinary, but its analyses must not take every core (docs/service.md).
+    limit_blas_threads(config.api.analysis_blas_threads)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
         logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
@@ -402,6 +407,8 @@ def run(args) -> int:
             else:
                 print("xymount: token from XYMOUNT_TOKEN or the configuration file", flush=True)
 
+        # Started its children (they keep the ordinary nice value): now this process steps back.
+        lower_priority(config.api.nice)
         app = create_app(config, token=token, controller_socket=socket_path, protocols=protocols,
                          on_ready=announce)
         server = uvicorn.Server(uvicorn.Config(app, log_level=args.log_level, access_log=False, lifespan="on",

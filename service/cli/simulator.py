@@ -47,11 +47,14 @@ def run(args) -> int:
         raise ConfigError("give at least one link: --modbus-tcp, --modbus-rtu, --serial or --serial-tcp")
     if not args.speed > 0:
         raise ConfigError(f"--speed must be positive, got {args.speed}")
-    from service.control.scheduling import request_short_slice
+    from service.control.scheduling import keep_running_in_the_background, limit_blas_threads, request_short_slice
 
     # The simulated drive stands for electronics with a processor of their own: its replies
-    # should not wait behind busy processes either (a short slice; no privilege needed).
+    # should not wait behind busy processes either (a short slice; no privilege needed), and its
+    # small numerics need no thread pool.
     request_short_slice(DRIVE_SLICE_US)
+    limit_blas_threads(1)
+    keep_running_in_the_background()  # serve starts it in a process group of its own
     try:
         asyncio.run(serve(args))
     except KeyboardInterrupt:

@@ -21,6 +21,7 @@ import threading
 import time
 from pathlib import Path
 
+from service.control.scheduling import CHILD_PROCESS_OPTIONS
 from service.errors import XymountError
 
 MAX_SOCKET_PATH = 100  # sun_path holds 108 bytes on Linux
@@ -87,7 +88,7 @@ class ControllerProcess:
             if self.epoch_unix_s is not None:
                 cmd += ["--epoch-unix-s", repr(float(self.epoch_unix_s))]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
-                                     start_new_session=True)
+                                     **CHILD_PROCESS_OPTIONS)
         self._pump_thread = threading.Thread(target=self._pump, name="xymount-controller-output", daemon=True)
         self._pump_thread.start()
         deadline = time.monotonic() + timeout_s

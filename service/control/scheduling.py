@@ -20,6 +20,7 @@ import gc
 import logging
 import os
 import platform
+import signal
 import sys
 
 log = logging.getLogger(__name__)
@@ -176,6 +177,69 @@ def lock_memory() -> bool:
     return True
 
 
+#: How ``serve`` starts the controller and the simulated drive: each in a process group of its
+#: own (the terminal's Ctrl-C reaches ``serve`` only, which stops them in order), but in the
+#: caller's session.  A new session (``setsid``) would also mean a new scheduler autogroup on
+#: Linux (CONFIG_SCHED_AUTOGROUP, on in most distributions): the fair scheduler first shares a
+#: CPU between groups, and a woken controller's short slice then counts only inside its own
+#: group, so a busy API thread on that CPU is not preempted for it.  Measured on 2 cores (status
+#: floods and fits, bench/cycle.py scenario c): the controller in its own session waited up to
+#: 3.4 ms behind an API analysis thread, with the other CPU idle; lateness p99 2.7 ms in its own
+#: session, 0.8 ms in the caller's.
+CHILD_PROCESS_OPTIONS = {"process_group": 0}
+
+
+def keep_running_in_the_background() -> None:
+    """Ignore SIGTTOU, so that the process is never stopped for writing to the terminal.
+
+    The controller and the simulated drive share the terminal of the ``serve`` that started them
+    but are not its foreground process group; with ``stty tostop`` the kernel would stop a
+    background process at its first log line on the terminal.  Ignored, the write goes through.
+    """
+    signal.signal(signal.SIGTTOU, signal.SIG_IGN)
+
+
+def lower_priority(nice: int) -> int:
+    """Raise the nice value of every thread of this process to ``nice`` (never lower it).
+
+    Used by the API process, after it has started the controller and the drive (children would
+    inherit it): when the cycle and the API want the same CPU, the fair scheduler then gives the
+    cycle the larger share and picks it first.  Raising a nice value needs no privilege.  Threads
+    started later inherit it from the thread that starts them.  Returns the nice value now.
+    """
+    for tid in _threads():
+        try:
+            if os.getpriority(os.PRIO_PROCESS, tid) < nice:
+                os.setpriority(os.PRIO_PROCESS, tid, nice)  # per thread on Linux
+        except ProcessLookupError:  # the thread ended meanwhile
+            continue
+        except OSError as exc:  # pragma: no cover - raising a nice value is always allowed
+            log.warning("cannot set nice %d on thread %d: %s", nice, tid, exc)
+    return os.getpriority(os.PRIO_PROCESS, 0)
+
+
+def limit_blas_threads(threads: int) -> int | None:
+    """Let the linear algebra library numpy uses (OpenBLAS, MKL, BLIS) run at most ``threads`` threads.
+
+    Left alone, OpenBLAS starts one thread per core and, after each call, keeps them spinning
+    for a while waiting for more work.  On a small controller machine that takes every core:
+    measured on 2 cores, five 20,000-point fits took 1.07 s of CPU time (0.54 s of wall time)
+    with the default two threads and 0.32 s of both with one.  Returns the limit set, or None when no such library
+    is loaded (or threadpoolctl cannot reach it), which is logged and otherwise harmless.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a declared dependency
+        log.warning("threadpoolctl is not installed: the linear algebra library keeps its own thread count")
+        return None
+    try:
+        threadpool_limits(limits=threads, user_api="blas")
+    except Exception as exc:  # noqa: BLE001 - a library it cannot drive must not stop the process
+        log.warning("cannot limit the linear algebra library to %d threads: %s", threads, exc)
+        return None
+    return threads
+
+
 def tune_process(cycle_config) -> dict:
     """Tune this process for the cycle, as ``cycle_config`` asks; returns what was achieved.
 
@@ -185,7 +249,11 @@ def tune_process(cycle_config) -> dict:
     * ``cycle.cpu``: pin to that CPU; ``cycle.realtime_priority``: SCHED_FIFO at that priority;
       ``cycle.lock_memory``: mlockall; ``cycle.slice_us``: a short fair-scheduler slice;
       ``cycle.cpu_wakeup_latency_us``: hold the CPUs' wake-up latency (PM QoS).
+    * the linear algebra library runs on one thread (:func:`limit_blas_threads`).
     """
+    # The cycle's numerics are a few small vectors: threads would only spin beside it (and under
+    # SCHED_FIFO a spinning BLAS thread would hold a core against everything else).
+    limit_blas_threads(1)
     gc.collect()
     gc.freeze()
     sys.setswitchinterval(SWITCH_INTERVAL_S)

@@ -128,3 +128,74 @@ def test_serve_simulator_runs_a_device_of_the_configured_mount_kind(tmp_path):
         proc.stdout.close()
         proc.stderr.close()
     assert code == 0, err
+
+
+def _thread_nices(pid: int) -> set[int]:
+    found = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            found.add(os.getpriority(os.PRIO_PROCESS, int(tid)))
+        except ProcessLookupError:
+            pass
+    return found
+
+
+def _ignores_sigttou(pid: int) -> bool:
+    with open(f"/proc/{pid}/status") as fh:
+        lines = fh.read().splitlines()
+    for line in lines:
+        if line.startswith("SigIgn:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGTTOU - 1) & 1)
+    raise AssertionError(f"no SigIgn line for process {pid}")
+
+
+def test_serve_keeps_its_children_in_its_session_and_steps_back_for_the_cycle(tmp_path):
+    """The controller and the drive: their own process groups (Ctrl-C reaches serve alone, which
+    stops them in order), serve's session (the same scheduler group), the ordinary nice value, and
+    never stopped for writing to the terminal; the API process at api.nice (5)."""
+    env = {k: v for k, v in os.environ.items() if k != "XYMOUNT_TOKEN"}
+    args = ["--simulator", "--port", "0", "--data-dir", str(tmp_path / "data"),
+            "--alpaca-port", "0", "--alpaca-discovery-port", "0", "--indi-port", "0"]
+    # serve in a process group of its own, as a shell runs a foreground job.
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, process_group=0)
+    children: list[int] = []
+    err = ""
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("xymount: token"):
+                break
+        text = "".join(lines)
+        simulator = int(re.search(r"simulated mount on \S+ \(process (\d+),", text).group(1))
+        controller = int(re.search(r"controller process (\d+) ", text).group(1))
+        children = [simulator, controller]
+        base = os.getpriority(os.PRIO_PROCESS, 0)
+        for child in children:
+            assert os.getsid(child) == os.getsid(proc.pid)
+            assert os.getpgid(child) == child != os.getpgid(proc.pid)
+            assert _thread_nices(child) == {base}
+            assert _ignores_sigttou(child)
+        assert _thread_nices(proc.pid) == {max(base, 5)}
+        # Ctrl-C from the terminal: SIGINT to serve's process group only.
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:  # a failed check: stop serve (it stops its children), then make sure
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        left_running = []
+        for child in children:  # a child left running holds serve's output pipes open
+            try:
+                os.kill(child, signal.SIGKILL)
+                left_running.append(child)
+            except ProcessLookupError:
+                pass
+        if not err:
+            _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0 and "xymount: stopped" in err, err
+    assert left_running == [], "serve left its children running"  # it stops them and waits for them

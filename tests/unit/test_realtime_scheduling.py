@@ -136,3 +136,62 @@ def test_a_refused_wakeup_latency_is_a_warning(monkeypatch, caplog):
     with caplog.at_level(logging.WARNING, logger="service.control.scheduling"):
         assert scheduling.hold_cpu_wakeup_latency(0) is False
     assert "cannot hold the CPU wake-up latency" in caplog.text
+
+
+def test_the_linear_algebra_library_is_held_to_the_threads_asked_for():
+    code = """
+import numpy
+from threadpoolctl import threadpool_info
+from service.control.scheduling import limit_blas_threads, tune_process
+from service.config import CycleConfig
+blas = lambda: sorted({p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"})
+found = blas()
+set_to = limit_blas_threads(1)
+after_one = blas()
+tune_process(CycleConfig(slice_us=None))
+after_tune = blas()
+print(found, set_to, after_one, after_tune)
+"""
+    found, set_to, after_one, after_tune = run_in_child(code).split(" ")
+    if found == "[]":
+        pytest.skip("numpy here links no BLAS that threadpoolctl can reach")
+    assert (set_to, after_one, after_tune) == ("1", "[1]", "[1]")
+
+
+def test_the_analysis_threads_config_bounds():
+    base = {"site": {"latitude_deg": 43.8, "longitude_deg": 125.3}}
+    assert ServiceConfig.model_validate(base).api.analysis_blas_threads == 1
+    assert ServiceConfig.model_validate({**base, "api": {"analysis_blas_threads": 2}}).api.analysis_blas_threads == 2
+    for bad in (0, -1, 1000, "many"):
+        with pytest.raises(ValueError, match="analysis_blas_threads"):
+            ServiceConfig.model_validate({**base, "api": {"analysis_blas_threads": bad}})
+
+
+def test_lower_priority_reaches_every_thread_and_never_lowers_a_nice_value():
+    code = """
+import os, threading
+from service.control.scheduling import lower_priority
+def nices():
+    found = set()
+    for t in os.listdir('/proc/self/task'):
+        try:
+            found.add(os.getpriority(os.PRIO_PROCESS, int(t)))
+        except ProcessLookupError:  # a thread that has just ended
+            pass
+    return sorted(found)
+started = threading.Event(); done = threading.Event()
+worker = threading.Thread(target=lambda: (started.set(), done.wait(10))); worker.start(); started.wait(10)
+base = os.getpriority(os.PRIO_PROCESS, 0)  # the test may itself run niced
+before = [n - base for n in nices()]
+now = lower_priority(base + 5) - base
+after = [n - base for n in nices()]
+later = []
+t = threading.Thread(target=lambda: later.append(os.getpriority(os.PRIO_PROCESS, 0) - base)); t.start(); t.join()
+again = lower_priority(base + 3) - base  # asks for less: keeps 5 more
+done.set(); worker.join()
+print(before, now, after, later, again, [n - base for n in nices()])
+"""
+    if os.getpriority(os.PRIO_PROCESS, 0) > 14:
+        pytest.skip("the tests run at a nice value too high to raise by 5")
+    out = run_in_child(code)
+    assert out == "[0] 5 [5] [5] 5 [5]", out
