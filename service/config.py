@@ -228,9 +228,10 @@ class ApiConfig(_Strict):
     max_concurrent_analyses: int = Field(default=2, ge=1, le=64,
                                          description="fits, suggestions, diagnoses at once; beyond: 429")
     nice: int = Field(
-        default=5, ge=0, le=19,
+        default=0, ge=0, le=19,
         description="nice value of the API process, set once it has started the controller and the drive: "
-                    "the command cycle gets the CPU first when both want it (docs/service.md)")
+                    "above 0 the command cycle gets the CPU first when both want it, and the API less "
+                    "beside other busy processes (docs/service.md)")
     analysis_blas_threads: int = Field(
         default=1, ge=1, le=256,
         description="threads the linear algebra library may use for one fit or diagnosis; 1 leaves the "

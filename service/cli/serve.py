@@ -407,7 +407,8 @@ def run(args) -> int:
             else:
                 print("xymount: token from XYMOUNT_TOKEN or the configuration file", flush=True)
 
-        # Started its children (they keep the ordinary nice value): now this process steps back.
+        # Its children are started (they keep the ordinary nice value): with api.nice above 0
+        # this process now steps back for the cycle.
         lower_priority(config.api.nice)
         app = create_app(config, token=token, controller_socket=socket_path, protocols=protocols,
                          on_ready=announce)

@@ -571,8 +571,7 @@ class Controller:
                     kind = CommandKind.TRACK if self._feed_forward else CommandKind.POSITION
                     self._pending = (CycleCommand(kind, *new_ref[:4]), new_ref)
             elif self._feed_forward:
-                vl, vb = pl.velocity, pb.velocity
-                await self.mount.command_track(sp_l - vl * lead, sp_b - vb * lead, vl, vb)
+                await self.mount.command_track(*new_ref[:4])
             else:
                 await self.mount.command_position(sp_l, sp_b)
                 self._command_mono = time.monotonic()

@@ -152,9 +152,13 @@ def _ignores_sigttou(pid: int) -> bool:
 def test_serve_keeps_its_children_in_its_session_and_steps_back_for_the_cycle(tmp_path):
     """The controller and the drive: their own process groups (Ctrl-C reaches serve alone, which
     stops them in order), serve's session (the same scheduler group), the ordinary nice value, and
-    never stopped for writing to the terminal; the API process at api.nice (5)."""
+    never stopped for writing to the terminal; the API process at api.nice."""
+    import json
+
+    config = tmp_path / "nice.json"
+    config.write_text(json.dumps({"site": {"latitude_deg": 43.82, "longitude_deg": 125.28}, "api": {"nice": 5}}))
     env = {k: v for k, v in os.environ.items() if k != "XYMOUNT_TOKEN"}
-    args = ["--simulator", "--port", "0", "--data-dir", str(tmp_path / "data"),
+    args = ["--simulator", "--config", str(config), "--port", "0", "--data-dir", str(tmp_path / "data"),
             "--alpaca-port", "0", "--alpaca-discovery-port", "0", "--indi-port", "0"]
     # serve in a process group of its own, as a shell runs a foreground job.
     proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", *args], stdout=subprocess.PIPE,
