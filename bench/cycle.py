@@ -19,8 +19,8 @@ and, after a warm-up, measures each scenario for ``--duration`` seconds at 100 H
   scheduler slice (``cycle.slice_us: null``): what the short slice of the default buys;
 * ``c-realtime``: c with ``cycle.realtime_priority``, to tell the scheduler's part of c's
   lateness from the kernel's own;
-* ``c-api-nice-0``: c again, on a ``serve`` whose API process keeps the ordinary nice value
-  (``api.nice: 0``) instead of stepping back to 5: what the nice value buys;
+* ``c-api-nice-5``: c again, on a ``serve`` whose API process steps back to nice 5 after
+  starting its children (``api.nice: 5``) instead of staying at the ordinary 0: what that buys;
 * ``c-analysis-threads-cores``: c again, on a ``serve`` whose analyses may use one linear
   algebra (BLAS) thread per core (``api.analysis_blas_threads``), the library's own default,
   instead of one: what holding the analyses to one thread buys;
@@ -301,7 +301,7 @@ def main(argv=None) -> int:
     parser.add_argument("--no-compare-slice", dest="compare_slice", action="store_false",
                         help="skip c-default-slice: c again with the kernel's default scheduler slice")
     parser.add_argument("--no-compare-nice", dest="compare_nice", action="store_false",
-                        help="skip c-api-nice-0: c again with the API process at nice 0 (api.nice)")
+                        help="skip c-api-nice-5: c again with the API process at nice 5 (api.nice)")
     parser.add_argument("--no-compare-analysis-threads", dest="compare_analysis_threads", action="store_false",
                         help="skip c-analysis-threads-cores: c again with one BLAS thread per core for the analyses")
     parser.add_argument("--no-compare-latency", dest="compare_latency", action="store_false",
@@ -328,8 +328,8 @@ def main(argv=None) -> int:
         if "c" in kinds and args.compare_slice:
             plan += [("c-default-slice", "c", {"cycle": {"slice_us": None}})]
         if "c" in kinds and args.compare_nice:
-            # The API process at the ordinary nice value, like the cycle.
-            plan += [("c-api-nice-0", "c", {"api": {"nice": 0}})]
+            # The API process stepping back for the cycle (the default keeps it at nice 0).
+            plan += [("c-api-nice-5", "c", {"api": {"nice": 5}})]
         if "c" in kinds and args.compare_analysis_threads:
             # The linear algebra library's own choice: one thread per core, spinning between calls.
             plan += [("c-analysis-threads-cores", "c", {"api": {"analysis_blas_threads": os.cpu_count() or 1}})]

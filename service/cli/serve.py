@@ -353,11 +353,11 @@ def run(args) -> int:
 
     config, token, generated, simulator = build(args)
     check_data_dir(config)
-    # This process stays ordinary, but its analyses must not take every core (docs/service.md).
-    limit_blas_threads(config.api.analysis_blas_threads)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
         logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+    # This process stays ordinary, but its analyses must not take every core (docs/service.md).
+    limit_blas_threads(config.api.analysis_blas_threads)
     sock = bind_socket(config.server.host, config.server.port)
     try:
         protocols = bind_protocol_sockets(config)

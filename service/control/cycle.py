@@ -235,7 +235,7 @@ class Controller:
         self._velocity_deg_s = (0.0, 0.0)  # of the encoders, from the last two good readings
         self._read_bad = False  # this cycle's reading did not come (debounce)
         self._exchanged = False  # this cycle's reading came in a cycle transaction
-        self._command_mono = -math.inf  # time.monotonic() when the last position command went out
+        self._command_mono = -math.inf  # time.monotonic() when the last command (any kind) went out
         self._read_link_failed = False  # ... because of a link error
         self._prev_demand_utc = 0.0
         self._profile_l = AxisProfile(config.axes.L.max_rate_deg_s, config.axes.L.max_accel_deg_s2)
@@ -572,6 +572,7 @@ class Controller:
                     self._pending = (CycleCommand(kind, *new_ref[:4]), new_ref)
             elif self._feed_forward:
                 await self.mount.command_track(*new_ref[:4])
+                self._command_mono = time.monotonic()
             else:
                 await self.mount.command_position(sp_l, sp_b)
                 self._command_mono = time.monotonic()

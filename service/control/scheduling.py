@@ -224,8 +224,9 @@ def limit_blas_threads(threads: int) -> int | None:
     Left alone, OpenBLAS starts one thread per core and, after each call, keeps them spinning
     for a while waiting for more work.  On a small controller machine that takes every core:
     measured on 2 cores, five 20,000-point fits took 1.07 s of CPU time (0.54 s of wall time)
-    with the default two threads and 0.32 s of both with one.  Returns the limit set, or None when no such library
-    is loaded (or threadpoolctl cannot reach it), which is logged and otherwise harmless.
+    with the default two threads and 0.32 s of both with one.  Returns the limit set, or None
+    when no such library is loaded (or threadpoolctl cannot reach it), which is logged and
+    otherwise harmless.
     """
     try:
         from threadpoolctl import threadpool_limits

@@ -56,15 +56,21 @@ def _controller(mount) -> Controller:
     return Controller(mount, make_config(), time_source=DeviceClockTime(EPOCH_UNIX_S))
 
 
+async def _track_a_star(ctl):
+    """Have the started ``ctl`` track a star high in the sky, on target; returns the star."""
+    star = _visible_star()
+    await ctl.track(star.ra_deg, star.dec_deg, name=star.name)
+    await until(ctl, lambda: ctl.sm.state is State.TRACKING and ctl.on_target)
+    return star
+
+
 def test_measure_star_runs_between_cycles_and_returns_the_star_place():
     async def main():
         mount = CameraFakeMount()
         ctl = _controller(mount)
         await ctl.start()
         try:
-            star = _visible_star()
-            await ctl.track(star.ra_deg, star.dec_deg, name=star.name)
-            await until(ctl, lambda: ctl.sm.state is State.TRACKING and ctl.on_target)
+            star = await _track_a_star(ctl)
             mount.calls.clear()
             m = await ctl.measure_star(camera=True, target_name=star.name)
             assert m.camera == CameraOffset(1.5, -2.5, CameraStatus.OK, 1)
@@ -124,9 +130,7 @@ def test_measure_star_without_a_camera_says_so():
         ctl = _controller(mount)
         await ctl.start()
         try:
-            star = _visible_star()
-            await ctl.track(star.ra_deg, star.dec_deg, name=star.name)
-            await until(ctl, lambda: ctl.sm.state is State.TRACKING and ctl.on_target)
+            await _track_a_star(ctl)
             with pytest.raises(StateError, match="no star camera"):
                 await ctl.measure_star(camera=True)
         finally:
@@ -135,23 +139,14 @@ def test_measure_star_without_a_camera_says_so():
     asyncio.run(main())
 
 
-def _track_a_star(ctl):
-    """Start ``ctl`` and have it tracking a star on target."""
-    async def go():
-        await ctl.start()
-        star = _visible_star()
-        await ctl.track(star.ra_deg, star.dec_deg, name=star.name)
-        await until(ctl, lambda: ctl.sm.state is State.TRACKING and ctl.on_target)
-    return go()
-
-
 def test_a_measurement_after_a_late_cycle_waits_for_the_axis_to_settle():
     """A command sent late is measured 0.3 periods after it went out, not at the half-way point."""
     async def main():
         mount = CameraFakeMount()
         ctl = _controller(mount)
-        await _track_a_star(ctl)
+        await ctl.start()
         try:
+            await _track_a_star(ctl)
             # Pause the cycle (the mount stays TRACKING the star): the test plays the cycle's task.
             task, ctl._task = ctl._task, None
             ctl._closing = True
