@@ -24,6 +24,13 @@ and, after a warm-up, measures each scenario for ``--duration`` seconds at 100 H
 * ``c-analysis-threads-cores``: c again, on a ``serve`` whose analyses may use one linear
   algebra (BLAS) thread per core (``api.analysis_blas_threads``), the library's own default,
   instead of one: what holding the analyses to one thread buys;
+* ``baseline-spin``, ``c-spin``, ``c-realtime-no-spin``: the early wake-up (``cycle.spin_us``):
+  baseline and c with the cycle woken 300 us before each tick and polling the clock up to it,
+  under ordinary scheduling (the default uses it under real-time scheduling only), and c under
+  real time without it;
+* ``c-analysis-in-api``, ``c-analysis-nice-0``: c again, with the analyses in threads of the API
+  process (``api.analysis_workers: 0``) instead of their worker process, and in the worker process
+  at nice 0 (``api.analysis_nice``) instead of 10: what each half of that change buys;
 * ``baseline-cpu-latency-0``, ``c-cpu-latency-0``: baseline and c on a ``serve`` whose
   controller holds the CPUs' wake-up latency at 0 (``cycle.cpu_wakeup_latency_us``, root only):
   idle CPUs poll instead of sleeping, or in a virtual machine being halted.
@@ -280,6 +287,7 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
             "fault_reason": status["fault"], "load_average_1min": max(load_before, load_average()),
             "realtime_priority": (status.get("controller") or {}).get("process", {}).get("realtime_priority"),
             "slice_us": (status.get("controller") or {}).get("process", {}).get("slice_us"),
+            "spin_us": (status.get("controller") or {}).get("process", {}).get("spin_us"),
             "cpu_wakeup_latency_us": (status.get("controller") or {}).get("process", {}).get("cpu_wakeup_latency_us"),
             "one_transaction": status["link"].get("one_transaction")}
     flooders = [r for r in results if "rps" in r]
@@ -304,6 +312,12 @@ def main(argv=None) -> int:
                         help="skip c-api-nice-5: c again with the API process at nice 5 (api.nice)")
     parser.add_argument("--no-compare-analysis-threads", dest="compare_analysis_threads", action="store_false",
                         help="skip c-analysis-threads-cores: c again with one BLAS thread per core for the analyses")
+    parser.add_argument("--no-compare-spin", dest="compare_spin", action="store_false",
+                        help="skip baseline-spin, c-spin and c-realtime-no-spin: the early wake-up "
+                             "(cycle.spin_us) under ordinary scheduling, and real time without it")
+    parser.add_argument("--no-compare-analysis-process", dest="compare_analysis_process", action="store_false",
+                        help="skip c-analysis-in-api and c-analysis-nice-0: c again with the analyses in threads of "
+                             "the API process, and in their worker process at nice 0")
     parser.add_argument("--no-compare-latency", dest="compare_latency", action="store_false",
                         help="skip baseline and c again with cycle.cpu_wakeup_latency_us 0 (needs root)")
     args = parser.parse_args(argv)
@@ -333,6 +347,18 @@ def main(argv=None) -> int:
         if "c" in kinds and args.compare_analysis_threads:
             # The linear algebra library's own choice: one thread per core, spinning between calls.
             plan += [("c-analysis-threads-cores", "c", {"api": {"analysis_blas_threads": os.cpu_count() or 1}})]
+        if "c" in kinds and args.compare_spin:
+            # The early wake-up (cycle.spin_us): under ordinary scheduling, where the default
+            # does not use it, and under real time without it.
+            spin = {"cycle": {"spin_us": 300}}
+            plan += [("baseline-spin", "baseline", spin), ("c-spin", "c", spin),
+                     ("c-realtime-no-spin", "c", {"cycle": {"realtime_priority": args.realtime_priority,
+                                                           "spin_us": 0}})]
+        if "c" in kinds and args.compare_analysis_process:
+            # Where the analyses run: in threads of the API process (as before the worker
+            # processes), and in the worker process without its higher nice value.
+            plan += [("c-analysis-in-api", "c", {"api": {"analysis_workers": 0}}),
+                     ("c-analysis-nice-0", "c", {"api": {"analysis_nice": 0}})]
         if args.compare_latency:
             held = {"cycle": {"cpu_wakeup_latency_us": 0}}
             plan += [(f"{k}-cpu-latency-0", k, held) for k in ("baseline", "c") if k in kinds]

@@ -192,6 +192,13 @@ class CycleConfig(_Strict):
         description="ask the Linux fair scheduler (EEVDF) for time slices this short for the controller, so "
                     "its timer wake-ups run ahead of busy processes (no privilege needed, its CPU share is "
                     "unchanged; none: the kernel's default slice)")
+    spin_us: float | None = Field(
+        default=None, ge=0.0, le=2500.0,
+        description="wake this long before each tick and poll the clock up to it, so the cost of waking an "
+                    "idle CPU (large in a virtual machine) is paid before the tick; costs this much CPU time "
+                    "per period, and a quarter of the period at most is used.  None: 300 us under real-time "
+                    "scheduling, 0 under ordinary scheduling, where a polling controller is set aside for "
+                    "other processes more often (measured: docs/service.md)")
     cpu_wakeup_latency_us: int | None = Field(
         default=None, ge=0, le=1000000,
         description="hold every CPU to this wake-up latency while the controller runs (PM QoS, "
@@ -232,6 +239,14 @@ class ApiConfig(_Strict):
         description="nice value of the API process, set once it has started the controller and the drive: "
                     "above 0 the command cycle gets the CPU first when both want it, and the API less "
                     "beside other busy processes (docs/service.md)")
+    analysis_workers: int = Field(
+        default=1, ge=0, le=64,
+        description="processes that run fits, suggestions and diagnoses beside the API's event loop; 0 runs "
+                    "them in threads of the API process (docs/service.md)")
+    analysis_nice: int = Field(
+        default=10, ge=0, le=19,
+        description="nice value of the analysis processes: above the API's, so the command cycle and the "
+                    "API get the CPU first when an analysis wants it too (docs/service.md)")
     analysis_blas_threads: int = Field(
         default=1, ge=1, le=256,
         description="threads the linear algebra library may use for one fit or diagnosis; 1 leaves the "

@@ -12,6 +12,20 @@ from __future__ import annotations
 class XymountError(Exception):
     """Root of every error raised by xymount."""
 
+    def __reduce__(self):
+        # Pickled whole, whatever the subclass's constructor takes: an error raised in an
+        # analysis worker process reaches the API process as the same class with the same
+        # message and attributes (pickle's default would call the constructor with the message
+        # alone, which fails for the errors that take more).
+        return _rebuild_error, (type(self), self.args, dict(self.__dict__))
+
+
+def _rebuild_error(cls, args, state):
+    error = cls.__new__(cls, *args)
+    Exception.__init__(error, *args)
+    error.__dict__.update(state)
+    return error
+
 
 # --- input and data -------------------------------------------------------------------------
 class InputError(XymountError, ValueError):
@@ -67,6 +81,10 @@ class EphemerisError(InputError):
 
 class ConvergenceError(XymountError):
     """An iteration (for example the reverse pointing model) did not converge."""
+
+
+class AnalysisWorkerError(XymountError):
+    """The worker process running an analysis stopped before it answered (the request may be sent again)."""
 
 
 # --- configuration --------------------------------------------------------------------------

@@ -32,6 +32,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.api.gate import API_PREFIX, SecurityAndAudit
+from service.api.analysis_workers import AnalysisWorkers
 from service.api.guard import (AnalysisSlots, ErrorBoundary, RequestLimits, document_errors, error_body,
                                error_kind, error_response, log_failure, status_for)
 from service.config import ServiceConfig
@@ -220,6 +221,7 @@ def create_app(config: ServiceConfig, *, token: str, controller_socket: str | os
         from service.audit import AuditRecorder
 
         store = await asyncio.to_thread(Store, config.data_dir)
+        app.state.analysis.start()
         controller = calibration = recorder = None
         protocol_servers: list = []
         try:
@@ -258,6 +260,7 @@ def create_app(config: ServiceConfig, *, token: str, controller_socket: str | os
             if recorder is not None:
                 app.state.audit = None
                 await recorder.close()
+            await app.state.analysis.close()
             await asyncio.to_thread(store.close)
 
     @contextlib.asynccontextmanager
@@ -298,6 +301,8 @@ def create_app(config: ServiceConfig, *, token: str, controller_socket: str | os
     app.state.startup_error = None
     app.state.audit = None
     app.state.analysis_slots = AnalysisSlots(config.api.max_concurrent_analyses, config.api.analysis_retry_after_s)
+    app.state.analysis = AnalysisWorkers(config.api.analysis_workers, config.api.analysis_nice,
+                                         config.api.analysis_blas_threads)
     install_error_handlers(app)
     from service.api.routes import build_router
 

@@ -30,7 +30,7 @@ from fastapi import Request
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
-from service.errors import (AuditError, BusyError, ControlError, FitError, InputError, LimitError, LinkError,
+from service.errors import (AnalysisWorkerError, AuditError, BusyError, ControlError, FitError, InputError, LimitError, LinkError,
                             NotFoundError, RateLimitError, RequestTooLargeError, StateError, StoreError,
                             StoreFullError, UnauthorizedError, XymountError)
 
@@ -61,7 +61,7 @@ def status_for(exc: BaseException) -> int:
         return 409
     if isinstance(exc, (LimitError, InputError, FitError)):
         return 422
-    if isinstance(exc, LinkError):
+    if isinstance(exc, (LinkError, AnalysisWorkerError)):
         return 503
     if isinstance(exc, ControlError):
         return 409
@@ -369,7 +369,8 @@ _DESCRIPTIONS = {
     "413": "request body larger than the configured limit",
     "422": "invalid input: the message says which field and why",
     "429": "too many requests (analyses running, or refused authentication): see Retry-After",
-    "503": "the link to the mount or the database is failing, or the service is starting",
+    "503": "the link to the mount or the database is failing, the service is starting, or an analysis "
+           "worker stopped (send it again)",
     "507": "the disk is full: nothing could be written (and the command was not run)",
 }
 

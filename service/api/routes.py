@@ -8,7 +8,6 @@ command at its next cycle boundary); database work and fits run in worker thread
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import json
 import re
 from pathlib import Path
@@ -273,14 +272,13 @@ def build_router() -> APIRouter:
                  summary="Fit a model to observations (CSV body or JSON): the 'fit --json' object")
     async def fit(request: Request) -> dict:
         obs, options = await _observations_and_options(request)
-        result = await asyncio.to_thread(wb.run_fit, obs, options)
-        return wb.jsonable(result.to_dict())
+        return _json_body(await request.app.state.analysis.run(wb.fit_body, obs, options))
 
     @router.post("/suggest", tags=["workbench"], dependencies=AUTH + HEAVY, openapi_extra=_CSV_BODY | _HEAVY_DOC,
                  summary="Rank the terms the model lacks: the 'suggest --json' object")
     async def suggest(request: Request) -> dict:
         obs, options = await _observations_and_options(request)
-        return await asyncio.to_thread(wb.run_suggest, obs, options)
+        return _json_body(await request.app.state.analysis.run(wb.suggest_body, obs, options))
 
     @router.post("/diagnose", tags=["workbench"], dependencies=AUTH + HEAVY, openapi_extra=_CSV_BODY | _HEAVY_DOC,
                  summary="Where the model fails: residual trends, structure tests, sky regions, outliers, and the URLs "
@@ -290,12 +288,8 @@ def build_router() -> APIRouter:
         data_dir = Path(request.app.state.config.data_dir)
         base_url = str(request.base_url).rstrip("/")
 
-        def work():
-            key = hashlib.sha256(json.dumps([obs.data_hash(), repr(options)]).encode()).hexdigest()[:16]
-            return wb.run_diagnose(obs, options, data_dir / "plots" / "posted" / key,
-                                   f"{base_url}{API_PREFIX}/plots/{key}")
-
-        return await asyncio.to_thread(work)
+        return _json_body(await request.app.state.analysis.run(
+            wb.diagnose_body, obs, options, data_dir / "plots" / "posted", f"{base_url}{API_PREFIX}/plots"))
 
     @router.get("/plots/{key}/{filename}", tags=["workbench"], response_class=FileResponse,
                 summary="One PNG plot drawn by POST /diagnose")
@@ -478,6 +472,11 @@ def _from_fit_options(fo: FitOptions, store):
         as_csv = dataclasses.replace(options, format="csv", azimuth_origin=None)
         return wb.observations_from_csv(text, as_csv, f"observation set {fo.observation_set_id}"), options
     return _parse_observations(fo.observations, options), options
+
+
+def _json_body(body: bytes) -> Response:
+    """An answer whose JSON an analysis worker has already made."""
+    return Response(content=body, media_type="application/json")
 
 
 async def _observations_and_options(request: Request):

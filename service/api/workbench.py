@@ -10,7 +10,9 @@ here: the routes parse requests into :class:`WorkbenchOptions` and call these fu
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
+import json
 import math
 from dataclasses import dataclass
 
@@ -162,6 +164,33 @@ def run_diagnose(obs: Observations, options: WorkbenchOptions, plots_dir, plots_
 
 #: The conversion every result's ``to_dict`` already applies; kept as a name for the routes.
 jsonable = json_safe
+
+
+def encode_json(value) -> bytes:
+    """``value`` (already JSON-safe) as the body FastAPI's ``JSONResponse`` would send."""
+    return json.dumps(value, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":")).encode("utf-8")
+
+
+# --- the bodies of the analysis routes, made in an analysis worker process ------------------
+# (service/api/analysis_workers.py): the result and its JSON both, so the API's event loop only
+# sends the bytes.
+def fit_body(obs: Observations, options: WorkbenchOptions) -> bytes:
+    """``POST /fit``'s answer: the ``fit --json`` object."""
+    return encode_json(jsonable(run_fit(obs, options).to_dict()))
+
+
+def suggest_body(obs: Observations, options: WorkbenchOptions) -> bytes:
+    """``POST /suggest``'s answer: the ``suggest --json`` object."""
+    return encode_json(run_suggest(obs, options))
+
+
+def diagnose_body(obs: Observations, options: WorkbenchOptions, plots_root, plots_url_root: str) -> bytes:
+    """``POST /diagnose``'s answer, its plots drawn into a folder of ``plots_root`` named after the
+    observations and options (the same request draws into the same folder)."""
+    from pathlib import Path
+
+    key = hashlib.sha256(json.dumps([obs.data_hash(), repr(options)]).encode()).hexdigest()[:16]
+    return encode_json(run_diagnose(obs, options, Path(plots_root) / key, f"{plots_url_root}/{key}"))
 
 
 #: a model is "worse" than the active one when its PSD on the judging observations is larger by

@@ -11,6 +11,17 @@ means the loop was too busy to run a cycle in time, and the ticks in between are
 cycle does not try to catch up; it runs once, for the current deadline).  Lateness is measured
 with ``time.monotonic()`` (the same clock as the timer) against the deadline of the tick.
 
+**Waking early** (``spin_s``, ``cycle.spin_us``): a CPU with nothing to run sleeps, and waking it
+costs time, on real hardware from its deeper idle states and above all in a virtual machine,
+where the host must first run the halted virtual CPU again (measured on the 2-core test machine:
+a bare timerfd loop at 100 Hz wakes 130 us late at the median, 270-300 us at p99).  With
+``spin_s`` the timer fires that much before each deadline and the ticker then polls the clock
+until the deadline itself, so the wake-up's cost is paid before the tick instead of after it:
+the same bare loop then starts within a few microseconds of the deadline at the median and
+within 140 us at p99 (``spin_s`` 300 us).  It costs ``spin_s`` of CPU time per period (3 % of one
+core at 100 Hz with 300 us).  A wake-up later than ``spin_s`` (a busy CPU, the host's own
+scheduling) is late by what exceeds it, and counted as before.
+
 ``ctypes`` reaches ``timerfd_create``/``timerfd_settime`` in libc (``os.timerfd_*`` only exist
 from Python 3.13).
 """
@@ -81,11 +92,15 @@ class TimerfdTicker:
     Use it from one task only, inside a running event loop; :meth:`close` releases the timer.
     """
 
-    def __init__(self, rate_hz: float) -> None:
+    def __init__(self, rate_hz: float, spin_s: float = 0.0) -> None:
         if not math.isfinite(rate_hz) or rate_hz <= 0:
             raise ValueError(f"tick rate must be a positive number of hertz, got {rate_hz!r}")
         self.rate_hz = float(rate_hz)
         self.period_s = 1.0 / self.rate_hz
+        if not math.isfinite(spin_s) or not 0.0 <= spin_s <= self.period_s / 4:
+            raise ValueError(f"the early wake-up must be between 0 and a quarter of the period "
+                             f"({self.period_s / 4 * 1e6:.0f} us), got {spin_s * 1e6!r} us")
+        self.spin_s = float(spin_s)
         lib = _lib()
         fd = lib.timerfd_create(CLOCK_MONOTONIC, TFD_NONBLOCK | TFD_CLOEXEC)
         if fd < 0:
@@ -100,10 +115,10 @@ class TimerfdTicker:
         self.total_missed = 0
 
     def start(self) -> None:
-        """Arm the timer: the first deadline is one period from now."""
+        """Arm the timer: the first deadline is one period from now (it fires ``spin_s`` before each)."""
         self._loop = asyncio.get_running_loop()
         self.start_s = time.monotonic() + self.period_s
-        spec = _Itimerspec(_timespec(self.period_s), _timespec(self.start_s))
+        spec = _Itimerspec(_timespec(self.period_s), _timespec(self.start_s - self.spin_s))
         if _lib().timerfd_settime(self._fd, TFD_TIMER_ABSTIME, ctypes.byref(spec), None) != 0:
             err = ctypes.get_errno()
             raise OSError(err, f"timerfd_settime failed: {os.strerror(err)}")
@@ -129,12 +144,17 @@ class TimerfdTicker:
                 await self._waiter
             finally:
                 self._waiter = None
-        woke = time.monotonic()
         expired, self._expirations = self._expirations, 0
         self._index += expired
         missed = expired - 1
         self.total_missed += missed
-        return Tick(self._index, self.start_s + self._index * self.period_s, woke, missed)
+        deadline = self.start_s + self._index * self.period_s
+        woke = time.monotonic()
+        if woke < deadline:  # woken early on purpose (spin_s): poll the clock up to the deadline
+            monotonic = time.monotonic
+            while woke < deadline:
+                woke = monotonic()
+        return Tick(self._index, deadline, woke, missed)
 
     def close(self) -> None:
         if self._fd >= 0:

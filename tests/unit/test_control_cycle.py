@@ -296,6 +296,69 @@ def test_ticker_keeps_absolute_deadlines_and_reports_missed_ticks():
     run(main())
 
 
+def _timer_remaining_s(ticker) -> float:
+    """Time until the ticker's timer next fires (timerfd_gettime), read from the kernel."""
+    import ctypes
+
+    from service.control import ticker as module
+
+    lib = module._lib()
+    lib.timerfd_gettime.argtypes = [ctypes.c_int, ctypes.POINTER(module._Itimerspec)]
+    spec = module._Itimerspec()
+    assert lib.timerfd_gettime(ticker._fd, ctypes.byref(spec)) == 0
+    return spec.it_value.tv_sec + spec.it_value.tv_nsec * 1e-9
+
+
+def test_an_early_ticker_fires_before_each_deadline_and_never_returns_before_it():
+    import time
+
+    from service.control.ticker import TimerfdTicker
+
+    async def main():
+        period, spin = 0.01, 0.0025
+        ticker = TimerfdTicker(1 / period, spin_s=spin)
+        try:
+            def next_early_fire(now: float) -> float:
+                k = math.floor((now + spin - ticker.start_s) / period) + 1
+                return ticker.start_s + k * period - spin
+
+            ticker.start()
+            for i in range(6):
+                if i:
+                    tick = await ticker.next()
+                    assert tick.woke_s >= tick.deadline_s  # polled up to its deadline, never before
+                    assert tick.deadline_s == pytest.approx(ticker.start_s + tick.index * period, abs=1e-12)
+                # The timer fires spin_s before each deadline (with spin_s 0 it would fire at the
+                # deadline, 2.5 ms later than this allows).
+                now = time.monotonic()
+                assert _timer_remaining_s(ticker) <= next_early_fire(now) - now + 1e-6
+        finally:
+            ticker.close()
+    run(main())
+
+
+@pytest.mark.parametrize("spin_s", [-1e-6, 0.0026, float("nan"), float("inf")])
+def test_an_early_wake_up_beyond_a_quarter_of_the_period_is_refused(spin_s):
+    from service.control.ticker import TimerfdTicker
+
+    with pytest.raises(ValueError, match="early wake-up"):
+        TimerfdTicker(100.0, spin_s=spin_s)
+
+
+def test_the_early_wake_up_defaults_to_real_time_only_and_keeps_to_a_quarter_period():
+    ctl = Controller(FakeMount(), make_config(rate_hz=100.0))
+    assert ctl.early_wake_s == 0.0  # ordinary scheduling: the cycle wakes at its tick
+    ctl.realtime = True
+    assert ctl.early_wake_s == pytest.approx(300e-6)
+    assert Controller(FakeMount(), make_config(rate_hz=100.0, spin_us=150.0)).early_wake_s == pytest.approx(150e-6)
+    assert Controller(FakeMount(), make_config(rate_hz=1000.0, spin_us=2000.0)).early_wake_s == pytest.approx(250e-6)
+    forced_off = Controller(FakeMount(), make_config(rate_hz=100.0, spin_us=0.0))
+    forced_off.realtime = True
+    assert forced_off.early_wake_s == 0.0
+    with pytest.raises(ValueError, match="spin_us"):
+        make_config(spin_us=-1.0)
+
+
 def test_an_unset_dut1_comes_from_the_iers_table():
     from service.control.earth import iers_table
     from service.control.targets import Sidereal

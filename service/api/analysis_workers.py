@@ -1,0 +1,145 @@
+"""Analyses in worker processes: fits, suggestions and diagnoses run beside the API's event loop.
+
+A 20,000-point fit or a diagnosis with its plots takes tens to hundreds of milliseconds of CPU.
+Run in a thread of the API process, it holds the interpreter lock between its numerical steps,
+so the event loop that answers ``/status`` and forwards a stop waits for it, and converting its
+result to JSON runs on the event loop itself.  Run in a worker process, it shares nothing with
+the event loop; the worker hands back the finished JSON body (bytes), which the route sends as
+it is.
+
+The workers run at a higher nice value than the API (``api.analysis_nice``, default 10), with one
+linear algebra thread each (``api.analysis_blas_threads``).  The command cycle's process then
+gets the CPU ahead of an analysis whenever both want it: the kernel's fair scheduler weighs a
+nice-10 process at about a tenth of an ordinary one, so a woken controller is always due before
+it.  Beside other busy processes an analysis then takes longer; nothing else does.
+
+``api.analysis_workers`` processes (default 1, so a second core stays for the cycle and the drive
+link) are started from a *forkserver*: a clean process that has imported the analysis code once,
+so a worker starts in milliseconds and inherits none of the API's threads or sockets.  The pool
+is started with the API and warmed up at once, so the first request does not wait for imports.
+``api.analysis_workers: 0`` runs the analyses in threads of the API process, as before.
+
+A worker that dies (killed, out of memory) fails only the request it was running, with a 503
+that says so (:class:`~service.errors.AnalysisWorkerError`); the next request starts a new pool.
+Errors an analysis raises on purpose (bad input, a singular term set) reach the route unchanged:
+the project's errors survive the trip between processes (``XymountError.__reduce__``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+import multiprocessing
+import os
+import signal
+import threading
+from concurrent.futures.process import BrokenProcessPool
+
+from service.errors import AnalysisWorkerError
+
+log = logging.getLogger(__name__)
+
+#: Modules the forkserver imports once, so that every worker starts with them loaded.
+PRELOAD = ["service.api.analysis_workers", "service.api.workbench", "service.pointing.fit",
+           "service.pointing.diagnose", "service.pointing.suggest", "service.plots"]
+
+_preload_lock = threading.Lock()
+_preload_set = False
+
+
+def _init_worker(nice: int, blas_threads: int) -> None:
+    """Runs first in every worker process."""
+    # A Ctrl-C in the terminal reaches every process of ``serve``'s process group; ``serve``
+    # itself stops the pool in order, so a worker must not die of it half-way.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from service.control.scheduling import limit_blas_threads, lower_priority
+
+    lower_priority(nice)
+    limit_blas_threads(blas_threads)
+
+
+def _warm_up() -> int:
+    """The first job of a new pool: imports what the analyses need (before a request waits for it)."""
+    import service.api.workbench  # noqa: F401
+    import service.plots  # noqa: F401
+    import service.pointing.diagnose  # noqa: F401
+    import service.pointing.suggest  # noqa: F401
+
+    return os.getpid()
+
+
+class AnalysisWorkers:
+    """The worker processes of one API process (``app.state.analysis``)."""
+
+    def __init__(self, workers: int = 1, nice: int = 10, blas_threads: int = 1) -> None:
+        self.workers = int(workers)
+        self.nice = int(nice)
+        self.blas_threads = int(blas_threads)
+        self._executor: concurrent.futures.ProcessPoolExecutor | None = None
+        self._closed = False
+        self.restarts = 0
+
+    @property
+    def in_process(self) -> bool:
+        """True when analyses run in threads of the API process (``api.analysis_workers: 0``)."""
+        return self.workers == 0
+
+    def start(self) -> None:
+        """Start the pool and warm it up (no-op with ``workers == 0``); does not wait for it."""
+        self._closed = False
+        if not self.in_process:
+            self._pool().submit(_warm_up)
+
+    def _pool(self) -> concurrent.futures.ProcessPoolExecutor:
+        if self._executor is None:
+            global _preload_set
+            context = multiprocessing.get_context("forkserver")
+            with _preload_lock:
+                if not _preload_set:  # one forkserver per API process, so one preload list
+                    context.set_forkserver_preload(PRELOAD)
+                    _preload_set = True
+            self._executor = concurrent.futures.ProcessPoolExecutor(
+                max_workers=self.workers, mp_context=context, initializer=_init_worker,
+                initargs=(self.nice, self.blas_threads))
+        return self._executor
+
+    async def run(self, fn, /, *args):
+        """``fn(*args)`` in a worker process (or a thread, with ``workers == 0``); its result."""
+        if self._closed:
+            raise AnalysisWorkerError("the service is shutting down: no new analysis is started")
+        if self.in_process:
+            return await asyncio.to_thread(fn, *args)
+        executor = self._pool()
+        try:
+            future = executor.submit(fn, *args)
+        except BrokenProcessPool:  # the pool broke between two requests: start a new one
+            self._discard(executor)
+            future = self._pool().submit(fn, *args)
+        try:
+            return await asyncio.wrap_future(future)
+        except BrokenProcessPool as exc:
+            self._discard(executor)
+            raise AnalysisWorkerError(
+                "the analysis worker process stopped while it ran this request (killed, or out of memory?); "
+                "a new one is started: send the request again") from exc
+
+    def _discard(self, executor) -> None:
+        if self._executor is executor:
+            self._executor = None
+            self.restarts += 1
+            log.error("an analysis worker process stopped; the next analysis starts a new one")
+        executor.shutdown(wait=False, cancel_futures=True)
+
+    def worker_pids(self) -> list[int]:
+        """The process ids of the running workers (for tests and the status of the service)."""
+        executor = self._executor
+        processes = getattr(executor, "_processes", None) or {}
+        return sorted(p.pid for p in list(processes.values()) if p.pid is not None)
+
+    async def close(self) -> None:
+        """Stop the workers; an analysis still running is waited for (it ends with its request)."""
+        self._closed = True
+        executor, self._executor = self._executor, None
+        if executor is not None:
+            await asyncio.to_thread(executor.shutdown, wait=True, cancel_futures=True)
