@@ -28,9 +28,9 @@ and, after a warm-up, measures each scenario for ``--duration`` seconds at 100 H
   baseline and c with the cycle woken 300 us before each tick and polling the clock up to it,
   under ordinary scheduling (the default uses it under real-time scheduling only), and c under
   real time without it;
-* ``c-analysis-in-api``, ``c-analysis-nice-0``: c again, with the analyses in threads of the API
+* ``c-analysis-in-api``, ``c-analysis-nice-10``: c again, with the analyses in threads of the API
   process (``api.analysis_workers: 0``) instead of their worker process, and in the worker process
-  at nice 0 (``api.analysis_nice``) instead of 10: what each half of that change buys;
+  at nice 10 (``api.analysis_nice``) instead of the ordinary 0;
 * ``baseline-cpu-latency-0``, ``c-cpu-latency-0``: baseline and c on a ``serve`` whose
   controller holds the CPUs' wake-up latency at 0 (``cycle.cpu_wakeup_latency_us``, root only):
   idle CPUs poll instead of sleeping, or in a virtual machine being halted.
@@ -316,8 +316,8 @@ def main(argv=None) -> int:
                         help="skip baseline-spin, c-spin and c-realtime-no-spin: the early wake-up "
                              "(cycle.spin_us) under ordinary scheduling, and real time without it")
     parser.add_argument("--no-compare-analysis-process", dest="compare_analysis_process", action="store_false",
-                        help="skip c-analysis-in-api and c-analysis-nice-0: c again with the analyses in threads of "
-                             "the API process, and in their worker process at nice 0")
+                        help="skip c-analysis-in-api and c-analysis-nice-10: c again with the analyses in threads "
+                             "of the API process, and in their worker process at nice 10")
     parser.add_argument("--no-compare-latency", dest="compare_latency", action="store_false",
                         help="skip baseline and c again with cycle.cpu_wakeup_latency_us 0 (needs root)")
     args = parser.parse_args(argv)
@@ -356,9 +356,9 @@ def main(argv=None) -> int:
                                                            "spin_us": 0}})]
         if "c" in kinds and args.compare_analysis_process:
             # Where the analyses run: in threads of the API process (as before the worker
-            # processes), and in the worker process without its higher nice value.
+            # processes), and in the worker process at a higher nice value.
             plan += [("c-analysis-in-api", "c", {"api": {"analysis_workers": 0}}),
-                     ("c-analysis-nice-0", "c", {"api": {"analysis_nice": 0}})]
+                     ("c-analysis-nice-10", "c", {"api": {"analysis_nice": 10}})]
         if args.compare_latency:
             held = {"cycle": {"cpu_wakeup_latency_us": 0}}
             plan += [(f"{k}-cpu-latency-0", k, held) for k in ("baseline", "c") if k in kinds]

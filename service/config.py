@@ -244,9 +244,9 @@ class ApiConfig(_Strict):
         description="processes that run fits, suggestions and diagnoses beside the API's event loop; 0 runs "
                     "them in threads of the API process (docs/service.md)")
     analysis_nice: int = Field(
-        default=10, ge=0, le=19,
-        description="nice value of the analysis processes: above the API's, so the command cycle and the "
-                    "API get the CPU first when an analysis wants it too (docs/service.md)")
+        default=0, ge=0, le=19,
+        description="nice value of the analysis processes (0-19); the runs of docs/service.md found the "
+                    "cycle later with 10 or 19 than with 0, so the default leaves them ordinary")
     analysis_blas_threads: int = Field(
         default=1, ge=1, le=256,
         description="threads the linear algebra library may use for one fit or diagnosis; 1 leaves the "

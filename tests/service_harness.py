@@ -243,6 +243,11 @@ class ApiProcess:
 
     def _close_output(self) -> None:
         self._pump.join(5.0)
+        if self._pump.is_alive():
+            # A process the API started outlived it and holds its output open: closing the pipe
+            # under the reading thread would block here for good, so leave both (the test that
+            # cares says which process is left).
+            return
         if not self.proc.stdout.closed:
             self.proc.stdout.close()
 

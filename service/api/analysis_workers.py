@@ -7,11 +7,10 @@ result to JSON runs on the event loop itself.  Run in a worker process, it share
 the event loop; the worker hands back the finished JSON body (bytes), which the route sends as
 it is.
 
-The workers run at a higher nice value than the API (``api.analysis_nice``, default 10), with one
-linear algebra thread each (``api.analysis_blas_threads``).  The command cycle's process then
-gets the CPU ahead of an analysis whenever both want it: the kernel's fair scheduler weighs a
-nice-10 process at about a tenth of an ordinary one, so a woken controller is always due before
-it.  Beside other busy processes an analysis then takes longer; nothing else does.
+The workers run at nice ``api.analysis_nice`` (default 0, the API's own), with one linear
+algebra thread each (``api.analysis_blas_threads``).  A higher nice value looks as if it would
+give the command cycle the CPU sooner, but the benchmark's runs found the cycle *later* with
+the workers at nice 10 or 19 than at 0 (docs/service.md), so the default leaves them ordinary.
 
 ``api.analysis_workers`` processes (default 1, so a second core stays for the cycle and the drive
 link) are started from a *forkserver*: a clean process that has imported the analysis code once,
@@ -32,8 +31,10 @@ import concurrent.futures
 import logging
 import multiprocessing
 import os
+import select
 import signal
 import threading
+import time
 from concurrent.futures.process import BrokenProcessPool
 
 from service.errors import AnalysisWorkerError
@@ -42,21 +43,60 @@ log = logging.getLogger(__name__)
 
 #: Modules the forkserver imports once, so that every worker starts with them loaded.
 PRELOAD = ["service.api.analysis_workers", "service.api.workbench", "service.pointing.fit",
-           "service.pointing.diagnose", "service.pointing.suggest", "service.plots"]
+           "service.pointing.diagnose", "service.pointing.suggest", "service.plots", "service.api.web"]
 
 _preload_lock = threading.Lock()
 _preload_set = False
 
 
-def _init_worker(nice: int, blas_threads: int) -> None:
+def _init_worker(api_pid: int, nice: int, blas_threads: int) -> None:
     """Runs first in every worker process."""
     # A Ctrl-C in the terminal reaches every process of ``serve``'s process group; ``serve``
     # itself stops the pool in order, so a worker must not die of it half-way.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _exit_with(api_pid)
     from service.control.scheduling import limit_blas_threads, lower_priority
 
     lower_priority(nice)
     limit_blas_threads(blas_threads)
+
+
+def _exit_with(api_pid: int) -> None:
+    """End this worker when the API process ends, however it ends (``kill -9`` included).
+
+    A pool's worker does not notice on its own: it waits for its next job on a queue whose
+    write end it holds itself, and it is the forkserver's child, not the API's, so no
+    parent-death signal reaches it either.  Left behind it would keep its files open (the API's
+    standard output among them, so whoever reads that would never see its end) and the
+    forkserver alive.  A thread waits on a pidfd of the API process, which becomes readable
+    when that process exits.
+    """
+    try:
+        pidfd = os.pidfd_open(api_pid)
+    except (AttributeError, OSError):  # no pidfd (Linux before 5.3): poll the process instead
+        pidfd = None
+    if pidfd is None and not _alive(api_pid):
+        os._exit(0)
+
+    def wait() -> None:
+        if pidfd is not None:
+            select.select([pidfd], [], [])
+        else:
+            while _alive(api_pid):
+                time.sleep(0.5)
+        os._exit(0)
+
+    threading.Thread(target=wait, name="xymount-exit-with-api", daemon=True).start()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # there, but another user's (the pid was reused): not the API
+        return False
+    return True
 
 
 def _warm_up() -> int:
@@ -72,7 +112,7 @@ def _warm_up() -> int:
 class AnalysisWorkers:
     """The worker processes of one API process (``app.state.analysis``)."""
 
-    def __init__(self, workers: int = 1, nice: int = 10, blas_threads: int = 1) -> None:
+    def __init__(self, workers: int = 1, nice: int = 0, blas_threads: int = 1) -> None:
         self.workers = int(workers)
         self.nice = int(nice)
         self.blas_threads = int(blas_threads)
@@ -101,7 +141,7 @@ class AnalysisWorkers:
                     _preload_set = True
             self._executor = concurrent.futures.ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=context, initializer=_init_worker,
-                initargs=(self.nice, self.blas_threads))
+                initargs=(os.getpid(), self.nice, self.blas_threads))
         return self._executor
 
     async def run(self, fn, /, *args):

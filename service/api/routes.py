@@ -489,8 +489,7 @@ async def _observations_and_options(request: Request):
             raise InputError("the text body is not UTF-8 text") from None
         query = {k: v[-1] for k, v in parse_qs(request.url.query).items()}
         options = _query_options(query)
-        obs = await asyncio.to_thread(wb.observations_from_csv, text, options)
-        return obs, options
+        return wb.CsvText(text), options  # read in the analysis worker, with the rest of the work
     if content_type not in ("application/json", ""):
         raise InputError(f"send the observations as text/csv or application/json, not {content_type!r}")
     if not body.strip():

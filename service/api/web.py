@@ -35,7 +35,7 @@ from typing import Literal
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import FileResponse, RedirectResponse
+from fastapi.responses import FileResponse, RedirectResponse, Response
 from pydantic import ConfigDict, Field, model_validator
 
 from service.api import workbench as wb
@@ -133,9 +133,19 @@ def _source_text(body: AnalyseRequest, store) -> tuple[str, str]:
 
 
 def analyse(body: AnalyseRequest, store) -> dict:
+    """The workbench page's analysis of ``body``'s observations (posted, or a stored set)."""
+    text, source = _source_text(body, store)
+    return analyse_text(body, text, source)
+
+
+def analyse_body(body: AnalyseRequest, text: str, source: str) -> bytes:
+    """:func:`analyse` of observations already read, as the JSON body (made in an analysis worker)."""
+    return wb.encode_json(analyse_text(body, text, source))
+
+
+def analyse_text(body: AnalyseRequest, text: str, source: str) -> dict:
     from service.pointing.diagnose import diagnose
 
-    text, source = _source_text(body, store)
     options = wb.WorkbenchOptions(mount=body.mount, latitude_deg=body.latitude_deg, preset=body.preset,
                                   terms=list(body.terms), weighting=body.weighting, mask=tuple(body.mask),
                                   unmask=tuple(body.unmask) if body.unmask else None, alpha=body.alpha,
@@ -329,7 +339,9 @@ def build_web_router() -> APIRouter:
     @router.post("/workbench/analyse", dependencies=AUTH + HEAVY, openapi_extra=_HEAVY_DOC,
                  summary="Fit, residuals per point, and optionally suggestions and a candidate's partial residuals")
     async def analyse_route(body: AnalyseRequest, request: Request) -> dict:
-        return await asyncio.to_thread(analyse, body, _store(request))
+        text, source = await asyncio.to_thread(_source_text, body, _store(request))
+        return Response(content=await request.app.state.analysis.run(analyse_body, body, text, source),
+                        media_type="application/json")
 
     @router.get("/stars", summary="The bright-star catalogue (the calibration runs' stars): names, J2000 places, "
                                   "proper motions, magnitudes")

@@ -174,21 +174,31 @@ def encode_json(value) -> bytes:
 # --- the bodies of the analysis routes, made in an analysis worker process ------------------
 # (service/api/analysis_workers.py): the result and its JSON both, so the API's event loop only
 # sends the bytes.
-def fit_body(obs: Observations, options: WorkbenchOptions) -> bytes:
+class CsvText(str):
+    """A request body of observations not read yet (CSV, TPOINT or PMFIT text): the analysis
+    worker reads it, so a large file is not parsed beside the API's event loop."""
+
+
+def _observations(obs: Observations | CsvText, options: WorkbenchOptions) -> Observations:
+    return observations_from_csv(str(obs), options) if isinstance(obs, CsvText) else obs
+
+
+def fit_body(obs: Observations | CsvText, options: WorkbenchOptions) -> bytes:
     """``POST /fit``'s answer: the ``fit --json`` object."""
-    return encode_json(jsonable(run_fit(obs, options).to_dict()))
+    return encode_json(jsonable(run_fit(_observations(obs, options), options).to_dict()))
 
 
-def suggest_body(obs: Observations, options: WorkbenchOptions) -> bytes:
+def suggest_body(obs: Observations | CsvText, options: WorkbenchOptions) -> bytes:
     """``POST /suggest``'s answer: the ``suggest --json`` object."""
-    return encode_json(run_suggest(obs, options))
+    return encode_json(run_suggest(_observations(obs, options), options))
 
 
-def diagnose_body(obs: Observations, options: WorkbenchOptions, plots_root, plots_url_root: str) -> bytes:
+def diagnose_body(obs: Observations | CsvText, options: WorkbenchOptions, plots_root, plots_url_root: str) -> bytes:
     """``POST /diagnose``'s answer, its plots drawn into a folder of ``plots_root`` named after the
     observations and options (the same request draws into the same folder)."""
     from pathlib import Path
 
+    obs = _observations(obs, options)
     key = hashlib.sha256(json.dumps([obs.data_hash(), repr(options)]).encode()).hexdigest()[:16]
     return encode_json(run_diagnose(obs, options, Path(plots_root) / key, f"{plots_url_root}/{key}"))
 

@@ -30,6 +30,34 @@ CLIENT_LOSS_S = 0.5
 MACHINE_ALLOWANCE_S = 0.05
 
 
+def descendants(pid: int) -> set[int]:
+    """Every process below ``pid`` (read from /proc: children, their children, ...)."""
+    import os
+
+    parents = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    parents[int(entry)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parents.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def alive(pid: int) -> bool:
+    """True while ``pid`` runs (a zombie, dead but not yet reaped, counts as ended)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def poll(condition, what: str, max_polls: int = 4000, pause_s: float = 0.005):
     """``condition()`` until it is truthy (bounded); returns its value."""
     for _ in range(max_polls):
@@ -67,9 +95,18 @@ def test_kill_9_of_the_api_while_tracking_stops_the_axes_after_the_stated_time_a
         svc.wait_for(lambda s: s["state"] == "TRACKING", "the star to be acquired")
         assert not axes_at_rest(svc)
 
+        # The API's own children (its analysis worker, the forkserver it comes from): they
+        # must not outlive it.  A fit first, so the worker is surely running.
+        fit = svc.post("/fit", content=b"l_deg,b_deg,dl_arcsec,db_arcsec\n" + b"".join(
+            f"{i * 7 % 150 - 75},{i * 11 % 140 - 70},{i % 5},{i % 3}\n".encode() for i in range(30)),
+            params={"preset": "basic"}, headers={"content-type": "text/csv"})
+        assert fit.status_code == 200, fit.text
+        children = descendants(svc.api.proc.pid)
+        assert children, "the API process has no analysis worker"
         killed_at = time.monotonic()
         svc.kill_api()
         assert not axes_at_rest(svc)  # still tracking: the controller waits client_loss_s first
+        poll(lambda: not any(alive(pid) for pid in children), "the API's analysis worker to end with it")
         poll(lambda: axes_at_rest(svc), "the controller to stop the axes")
         stopped_after = time.monotonic() - killed_at
         print(f"\nkill -9 of the API: the axes were at rest {stopped_after:.2f} s later "

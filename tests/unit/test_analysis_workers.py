@@ -51,7 +51,7 @@ def _singular() -> None:
 
 
 def test_fit_suggest_and_diagnose_answer_from_a_worker_process_as_they_do_in_the_api_process(tmp_path):
-    worker, inline = serve(tmp_path, "worker"), serve(tmp_path, "inline", analysis_workers=0)
+    worker, inline = serve(tmp_path, "worker", analysis_nice=7), serve(tmp_path, "inline", analysis_workers=0)
     try:
         for path in ("/fit?preset=basic", "/suggest?preset=basic", "/diagnose?preset=basic"):
             a = worker.http.post(path, content=CSV, headers=AUTH)
@@ -70,8 +70,8 @@ def test_fit_suggest_and_diagnose_answer_from_a_worker_process_as_they_do_in_the
         pools = worker.app.state.analysis
         pids = pools.worker_pids()
         assert pids and os.getpid() not in pids
-        for pid in pids:  # the configured nice value (10), above this process's
-            assert os.getpriority(os.PRIO_PROCESS, pid) == max(10, os.getpriority(os.PRIO_PROCESS, 0))
+        for pid in pids:  # the configured nice value, and never below this process's
+            assert os.getpriority(os.PRIO_PROCESS, pid) == max(7, os.getpriority(os.PRIO_PROCESS, 0))
         assert inline.app.state.analysis.worker_pids() == []
     finally:
         worker.close()
