@@ -24,10 +24,9 @@ and, after a warm-up, measures each scenario for ``--duration`` seconds at 100 H
 * ``c-analysis-threads-cores``: c again, on a ``serve`` whose analyses may use one linear
   algebra (BLAS) thread per core (``api.analysis_blas_threads``), the library's own default,
   instead of one: what holding the analyses to one thread buys;
-* ``baseline-spin``, ``c-spin``, ``c-realtime-no-spin``: the early wake-up (``cycle.spin_us``):
-  baseline and c with the cycle woken 300 us before each tick and polling the clock up to it,
-  under ordinary scheduling (the default uses it under real-time scheduling only), and c under
-  real time without it;
+* ``baseline-spin``, ``c-spin``, ``d-spin``: baseline, c and d (real time, two busy loops) with
+  the cycle woken 300 us before each tick, polling the clock up to it (``cycle.spin_us``; off by
+  default);
 * ``c-analysis-in-api``, ``c-analysis-nice-10``: c again, with the analyses in threads of the API
   process (``api.analysis_workers: 0``) instead of their worker process, and in the worker process
   at nice 10 (``api.analysis_nice``) instead of the ordinary 0;
@@ -313,8 +312,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-compare-analysis-threads", dest="compare_analysis_threads", action="store_false",
                         help="skip c-analysis-threads-cores: c again with one BLAS thread per core for the analyses")
     parser.add_argument("--no-compare-spin", dest="compare_spin", action="store_false",
-                        help="skip baseline-spin, c-spin and c-realtime-no-spin: the early wake-up "
-                             "(cycle.spin_us) under ordinary scheduling, and real time without it")
+                        help="skip baseline-spin, c-spin and d-spin: baseline, c and d (real time) with the "
+                             "early wake-up (cycle.spin_us 300)")
     parser.add_argument("--no-compare-analysis-process", dest="compare_analysis_process", action="store_false",
                         help="skip c-analysis-in-api and c-analysis-nice-10: c again with the analyses in threads "
                              "of the API process, and in their worker process at nice 10")
@@ -348,12 +347,11 @@ def main(argv=None) -> int:
             # The linear algebra library's own choice: one thread per core, spinning between calls.
             plan += [("c-analysis-threads-cores", "c", {"api": {"analysis_blas_threads": os.cpu_count() or 1}})]
         if "c" in kinds and args.compare_spin:
-            # The early wake-up (cycle.spin_us): under ordinary scheduling, where the default
-            # does not use it, and under real time without it.
+            # The early wake-up (cycle.spin_us, off by default): on a machine doing nothing
+            # else, under load, and under real time with two busy loops.
             spin = {"cycle": {"spin_us": 300}}
             plan += [("baseline-spin", "baseline", spin), ("c-spin", "c", spin),
-                     ("c-realtime-no-spin", "c", {"cycle": {"realtime_priority": args.realtime_priority,
-                                                           "spin_us": 0}})]
+                     ("d-spin", "d", {"cycle": {"realtime_priority": args.realtime_priority, "spin_us": 300}})]
         if "c" in kinds and args.compare_analysis_process:
             # Where the analyses run: in threads of the API process (as before the worker
             # processes), and in the worker process at a higher nice value.

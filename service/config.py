@@ -192,13 +192,13 @@ class CycleConfig(_Strict):
         description="ask the Linux fair scheduler (EEVDF) for time slices this short for the controller, so "
                     "its timer wake-ups run ahead of busy processes (no privilege needed, its CPU share is "
                     "unchanged; none: the kernel's default slice)")
-    spin_us: float | None = Field(
-        default=None, ge=0.0, le=2500.0,
+    spin_us: float = Field(
+        default=0.0, ge=0.0, le=2500.0,
         description="wake this long before each tick and poll the clock up to it, so the cost of waking an "
                     "idle CPU (large in a virtual machine) is paid before the tick; costs this much CPU time "
-                    "per period, and a quarter of the period at most is used.  None: 300 us under real-time "
-                    "scheduling, 0 under ordinary scheduling, where a polling controller is set aside for "
-                    "other processes more often (measured: docs/service.md)")
+                    "per period, and a quarter of the period at most is used.  0 (the default): wake at the "
+                    "tick; it helps a machine that does little else, and under load it can hurt "
+                    "(measured: docs/service.md)")
     cpu_wakeup_latency_us: int | None = Field(
         default=None, ge=0, le=1000000,
         description="hold every CPU to this wake-up latency while the controller runs (PM QoS, "

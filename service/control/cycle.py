@@ -179,10 +179,6 @@ class StarMeasurement:
         return Controller._encoder_error_arcsec(self.after, self.before.l_deg, self.before.b_deg)
 
 
-#: The early wake-up under real-time scheduling when ``cycle.spin_us`` is not set (us).
-REALTIME_SPIN_US = 300.0
-
-
 class Controller:
     """The command cycle and everything it owns: mount, state, target, model, metrics."""
 
@@ -253,22 +249,12 @@ class Controller:
         self._park_override: tuple[float, float] | None = None  # a park position set at run time
         #: Called after every cycle with (lateness_s, work_s): the controller process's snapshots.
         self.on_cycle = None
-        #: True once the process runs under real-time scheduling (set before :meth:`start`).
-        self.realtime = False
 
     @property
     def early_wake_s(self) -> float:
-        """How long before each tick the cycle wakes to poll the clock (``cycle.spin_us``).
-
-        ``None`` in the configuration: :data:`REALTIME_SPIN_US` under real-time scheduling, where
-        no ordinary process can take the CPU while the cycle polls, and 0 under ordinary
-        scheduling, where a controller that uses more CPU per period is set aside more often (the
-        runs of docs/service.md).  At most a quarter of the period.
-        """
-        spin_us = self.config.cycle.spin_us
-        if spin_us is None:
-            spin_us = REALTIME_SPIN_US if self.realtime else 0.0
-        return min(spin_us * 1e-6, self.period_s / 4)
+        """How long before each tick the cycle wakes to poll the clock (``cycle.spin_us``), at
+        most a quarter of the period."""
+        return min(self.config.cycle.spin_us * 1e-6, self.period_s / 4)
 
     # --- life cycle ---------------------------------------------------------------------------
     async def start(self) -> None:

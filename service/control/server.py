@@ -384,7 +384,6 @@ async def _main(config, socket_path: str, *, device_clock: bool, epoch_unix_s: f
     # memory: tens of milliseconds) before the link is up and the drive's watchdog armed.
     import service.pointing.model  # noqa: F401 - SetModel needs it; import it before gc.freeze
     tuning = tune_process(config.cycle)
-    controller.realtime = bool(tuning["realtime_priority"])
     tuning["spin_us"] = round(controller.early_wake_s * 1e6, 1)
     try:
         await mount.connect()

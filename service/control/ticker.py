@@ -20,7 +20,8 @@ until the deadline itself, so the wake-up's cost is paid before the tick instead
 the same bare loop then starts within a few microseconds of the deadline at the median and
 within 140 us at p99 (``spin_s`` 300 us).  It costs ``spin_s`` of CPU time per period (3 % of one
 core at 100 Hz with 300 us).  A wake-up later than ``spin_s`` (a busy CPU, the host's own
-scheduling) is late by what exceeds it, and counted as before.
+scheduling) is late by what exceeds it, and counted as before; and a process that polls can be
+set aside while it polls, which is why the controller leaves it off unless configured.
 
 ``ctypes`` reaches ``timerfd_create``/``timerfd_settime`` in libc (``os.timerfd_*`` only exist
 from Python 3.13).

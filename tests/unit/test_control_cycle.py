@@ -345,18 +345,13 @@ def test_an_early_wake_up_beyond_a_quarter_of_the_period_is_refused(spin_s):
         TimerfdTicker(100.0, spin_s=spin_s)
 
 
-def test_the_early_wake_up_defaults_to_real_time_only_and_keeps_to_a_quarter_period():
-    ctl = Controller(FakeMount(), make_config(rate_hz=100.0))
-    assert ctl.early_wake_s == 0.0  # ordinary scheduling: the cycle wakes at its tick
-    ctl.realtime = True
-    assert ctl.early_wake_s == pytest.approx(300e-6)
+def test_the_early_wake_up_is_off_by_default_and_keeps_to_a_quarter_period():
+    assert Controller(FakeMount(), make_config(rate_hz=100.0)).early_wake_s == 0.0
     assert Controller(FakeMount(), make_config(rate_hz=100.0, spin_us=150.0)).early_wake_s == pytest.approx(150e-6)
     assert Controller(FakeMount(), make_config(rate_hz=1000.0, spin_us=2000.0)).early_wake_s == pytest.approx(250e-6)
-    forced_off = Controller(FakeMount(), make_config(rate_hz=100.0, spin_us=0.0))
-    forced_off.realtime = True
-    assert forced_off.early_wake_s == 0.0
-    with pytest.raises(ValueError, match="spin_us"):
-        make_config(spin_us=-1.0)
+    for bad in (-1.0, 2501.0, None):
+        with pytest.raises(ValueError, match="spin_us"):
+            make_config(spin_us=bad)
 
 
 def test_an_unset_dut1_comes_from_the_iers_table():
