@@ -334,7 +334,7 @@ async def refuse_unknown_query(request: Request) -> None:
 
 # --- heavy work -------------------------------------------------------------------------------
 class AnalysisSlots:
-    """At most ``limit`` heavy analyses at once (fits run in worker threads on two cores)."""
+    """At most ``limit`` heavy analyses accepted at once (they run in the analysis workers)."""
 
     def __init__(self, limit: int, retry_after_s: float = 5.0) -> None:
         self.limit = int(limit)
