@@ -86,8 +86,10 @@ class ServedApp:
                 self.close()
                 raise RuntimeError("the service did not start")
             time.sleep(0.01)
-        self.http = httpx.Client(base_url=self.url + "/api/v1", timeout=10.0)
-        self.root = httpx.Client(base_url=self.url, timeout=10.0)
+        # A first fit or diagnosis waits for the analysis worker to start (its imports): seconds
+        # on a loaded machine.  The timeout bounds a hang; it is not a wait.
+        self.http = httpx.Client(base_url=self.url + "/api/v1", timeout=60.0)
+        self.root = httpx.Client(base_url=self.url, timeout=60.0)
         self.auth = {"Authorization": f"Bearer {TOKEN}"}
 
     def close(self) -> None:

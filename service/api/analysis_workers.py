@@ -15,7 +15,8 @@ the workers at nice 10 or 19 than at 0 (docs/service.md), so the default leaves 
 ``api.analysis_workers`` processes (default 1, so a second core stays for the cycle and the drive
 link) are started from a *forkserver*: a clean process that has imported the analysis code once,
 so a worker starts in milliseconds and inherits none of the API's threads or sockets.  The pool
-is started with the API and warmed up at once, so the first request does not wait for imports.
+is started with the API and warmed up at once (from a thread: the event loop never waits for a
+worker to start), so the first request does not wait for imports.
 ``api.analysis_workers: 0`` runs the analyses in threads of the API process, as before.
 
 A worker that dies (killed, out of memory) fails only the request it was running, with a 503
@@ -117,6 +118,7 @@ class AnalysisWorkers:
         self.nice = int(nice)
         self.blas_threads = int(blas_threads)
         self._executor: concurrent.futures.ProcessPoolExecutor | None = None
+        self._lock = threading.Lock()
         self._closed = False
         self.restarts = 0
 
@@ -126,23 +128,48 @@ class AnalysisWorkers:
         return self.workers == 0
 
     def start(self) -> None:
-        """Start the pool and warm it up (no-op with ``workers == 0``); does not wait for it."""
+        """Start the pool and warm it up (no-op with ``workers == 0``); does not wait for it.
+
+        Starting a worker waits for the forkserver to import the analysis code (seconds on a
+        loaded machine), so it happens in a thread, never on the event loop.
+        """
         self._closed = False
         if not self.in_process:
-            self._pool().submit(_warm_up)
+            threading.Thread(target=self._warm_up_in_background, name="xymount-analysis-warm-up", daemon=True).start()
+
+    def _warm_up_in_background(self) -> None:
+        try:
+            self._submit(_warm_up)
+        except Exception as exc:  # noqa: BLE001 - a request will meet the same problem and report it
+            log.warning("the analysis worker could not be started ahead of the first request: %s", exc)
 
     def _pool(self) -> concurrent.futures.ProcessPoolExecutor:
-        if self._executor is None:
-            global _preload_set
-            context = multiprocessing.get_context("forkserver")
-            with _preload_lock:
-                if not _preload_set:  # one forkserver per API process, so one preload list
-                    context.set_forkserver_preload(PRELOAD)
-                    _preload_set = True
-            self._executor = concurrent.futures.ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=context, initializer=_init_worker,
-                initargs=(os.getpid(), self.nice, self.blas_threads))
-        return self._executor
+        with self._lock:
+            if self._closed:
+                raise AnalysisWorkerError("the service is shutting down: no new analysis is started")
+            if self._executor is None:
+                global _preload_set
+                context = multiprocessing.get_context("forkserver")
+                with _preload_lock:
+                    if not _preload_set:  # one forkserver per API process, so one preload list
+                        context.set_forkserver_preload(PRELOAD)
+                        _preload_set = True
+                self._executor = concurrent.futures.ProcessPoolExecutor(
+                    max_workers=self.workers, mp_context=context, initializer=_init_worker,
+                    initargs=(os.getpid(), self.nice, self.blas_threads))
+            return self._executor
+
+    def _submit(self, fn, *args) -> tuple:
+        """Hand ``fn(*args)`` to the pool (in a thread: it may start a worker); (executor, future)."""
+        executor = self._pool()
+        try:
+            return executor, executor.submit(fn, *args)
+        except BrokenProcessPool:  # the pool broke between two requests: start a new one
+            self._discard(executor)
+            executor = self._pool()
+            return executor, executor.submit(fn, *args)
+        except RuntimeError:  # shut down meanwhile (the service is stopping)
+            raise AnalysisWorkerError("the service is shutting down: no new analysis is started") from None
 
     async def run(self, fn, /, *args):
         """``fn(*args)`` in a worker process (or a thread, with ``workers == 0``); its result."""
@@ -150,12 +177,7 @@ class AnalysisWorkers:
             raise AnalysisWorkerError("the service is shutting down: no new analysis is started")
         if self.in_process:
             return await asyncio.to_thread(fn, *args)
-        executor = self._pool()
-        try:
-            future = executor.submit(fn, *args)
-        except BrokenProcessPool:  # the pool broke between two requests: start a new one
-            self._discard(executor)
-            future = self._pool().submit(fn, *args)
+        executor, future = await asyncio.to_thread(self._submit, fn, *args)
         try:
             return await asyncio.wrap_future(future)
         except BrokenProcessPool as exc:
@@ -165,10 +187,12 @@ class AnalysisWorkers:
                 "a new one is started: send the request again") from exc
 
     def _discard(self, executor) -> None:
-        if self._executor is executor:
+        with self._lock:
+            if self._executor is not executor:
+                return  # already replaced (two requests saw the same broken pool)
             self._executor = None
             self.restarts += 1
-            log.error("an analysis worker process stopped; the next analysis starts a new one")
+        log.error("an analysis worker process stopped; the next analysis starts a new one")
         executor.shutdown(wait=False, cancel_futures=True)
 
     def worker_pids(self) -> list[int]:
@@ -180,6 +204,7 @@ class AnalysisWorkers:
     async def close(self) -> None:
         """Stop the workers; an analysis still running is waited for (it ends with its request)."""
         self._closed = True
-        executor, self._executor = self._executor, None
+        with self._lock:
+            executor, self._executor = self._executor, None
         if executor is not None:
             await asyncio.to_thread(executor.shutdown, wait=True, cancel_futures=True)
