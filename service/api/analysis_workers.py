@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 PRELOAD = ["service.api.analysis_workers", "service.api.workbench", "service.pointing.fit",
            "service.pointing.diagnose", "service.pointing.suggest", "service.plots", "service.api.web"]
 
+_SHUTTING_DOWN = "the service is shutting down: no new analysis is started"
 _preload_lock = threading.Lock()
 _preload_set = False
 
@@ -146,7 +147,7 @@ class AnalysisWorkers:
     def _pool(self) -> concurrent.futures.ProcessPoolExecutor:
         with self._lock:
             if self._closed:
-                raise AnalysisWorkerError("the service is shutting down: no new analysis is started")
+                raise AnalysisWorkerError(_SHUTTING_DOWN)
             if self._executor is None:
                 global _preload_set
                 context = multiprocessing.get_context("forkserver")
@@ -169,12 +170,12 @@ class AnalysisWorkers:
             executor = self._pool()
             return executor, executor.submit(fn, *args)
         except RuntimeError:  # shut down meanwhile (the service is stopping)
-            raise AnalysisWorkerError("the service is shutting down: no new analysis is started") from None
+            raise AnalysisWorkerError(_SHUTTING_DOWN) from None
 
     async def run(self, fn, /, *args):
         """``fn(*args)`` in a worker process (or a thread, with ``workers == 0``); its result."""
         if self._closed:
-            raise AnalysisWorkerError("the service is shutting down: no new analysis is started")
+            raise AnalysisWorkerError(_SHUTTING_DOWN)
         if self.in_process:
             return await asyncio.to_thread(fn, *args)
         executor, future = await asyncio.to_thread(self._submit, fn, *args)
@@ -196,7 +197,7 @@ class AnalysisWorkers:
         executor.shutdown(wait=False, cancel_futures=True)
 
     def worker_pids(self) -> list[int]:
-        """The process ids of the running workers (for tests and the status of the service)."""
+        """The process ids of the running workers."""
         executor = self._executor
         processes = getattr(executor, "_processes", None) or {}
         return sorted(p.pid for p in list(processes.values()) if p.pid is not None)

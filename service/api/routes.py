@@ -272,13 +272,13 @@ def build_router() -> APIRouter:
                  summary="Fit a model to observations (CSV body or JSON): the 'fit --json' object")
     async def fit(request: Request) -> dict:
         obs, options = await _observations_and_options(request)
-        return _json_body(await request.app.state.analysis.run(wb.fit_body, obs, options))
+        return json_body(await request.app.state.analysis.run(wb.fit_body, obs, options))
 
     @router.post("/suggest", tags=["workbench"], dependencies=AUTH + HEAVY, openapi_extra=_CSV_BODY | _HEAVY_DOC,
                  summary="Rank the terms the model lacks: the 'suggest --json' object")
     async def suggest(request: Request) -> dict:
         obs, options = await _observations_and_options(request)
-        return _json_body(await request.app.state.analysis.run(wb.suggest_body, obs, options))
+        return json_body(await request.app.state.analysis.run(wb.suggest_body, obs, options))
 
     @router.post("/diagnose", tags=["workbench"], dependencies=AUTH + HEAVY, openapi_extra=_CSV_BODY | _HEAVY_DOC,
                  summary="Where the model fails: residual trends, structure tests, sky regions, outliers, and the URLs "
@@ -288,7 +288,7 @@ def build_router() -> APIRouter:
         data_dir = Path(request.app.state.config.data_dir)
         base_url = str(request.base_url).rstrip("/")
 
-        return _json_body(await request.app.state.analysis.run(
+        return json_body(await request.app.state.analysis.run(
             wb.diagnose_body, obs, options, data_dir / "plots" / "posted", f"{base_url}{API_PREFIX}/plots"))
 
     @router.get("/plots/{key}/{filename}", tags=["workbench"], response_class=FileResponse,
@@ -474,7 +474,7 @@ def _from_fit_options(fo: FitOptions, store):
     return _parse_observations(fo.observations, options), options
 
 
-def _json_body(body: bytes) -> Response:
+def json_body(body: bytes) -> Response:
     """An answer whose JSON an analysis worker has already made."""
     return Response(content=body, media_type="application/json")
 

@@ -35,12 +35,12 @@ from typing import Literal
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import FileResponse, RedirectResponse, Response
+from fastapi.responses import FileResponse, RedirectResponse
 from pydantic import ConfigDict, Field, model_validator
 
 from service.api import workbench as wb
 from service.api.fields import MAX_POINTS, MAX_TERMS, CsvText, Id, Int, PointIndex, StrictBody, TermCode
-from service.api.routes import AUTH, HEAVY, _HEAVY_DOC
+from service.api.routes import AUTH, HEAVY, _HEAVY_DOC, json_body
 from service.api.schemas import _one_group_of
 from service.errors import InputError, NotFoundError, ObservationFileError
 
@@ -340,8 +340,7 @@ def build_web_router() -> APIRouter:
                  summary="Fit, residuals per point, and optionally suggestions and a candidate's partial residuals")
     async def analyse_route(body: AnalyseRequest, request: Request) -> dict:
         text, source = await asyncio.to_thread(_source_text, body, _store(request))
-        return Response(content=await request.app.state.analysis.run(analyse_body, body, text, source),
-                        media_type="application/json")
+        return json_body(await request.app.state.analysis.run(analyse_body, body, text, source))
 
     @router.get("/stars", summary="The bright-star catalogue (the calibration runs' stars): names, J2000 places, "
                                   "proper motions, magnitudes")
