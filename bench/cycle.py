@@ -1,6 +1,6 @@
 """Benchmark of the command cycle as users run it: ``xymount serve --simulator``, under load.
 
-    python bench/cycle.py [--json] [--duration 18] [--scenarios baseline,a,b,c,d]
+    python bench/cycle.py [--json] [--duration 18] [--scenarios baseline,a,b,c,d] [--repeat 1]
 
 Starts ``python -m service.cli serve --simulator`` exactly as the README does (plus ``--port 0``,
 free ports for Alpaca and INDI, and a temporary ``--data-dir``): three processes, the API, the controller and the simulated
@@ -39,6 +39,14 @@ The cycle's numbers come from the service itself: ``GET /metrics`` before and af
 before it) and ``GET /status`` for the state.  Lateness p99 is read from the histogram's buckets
 (interpolated within a bucket; the share of cycles later than 500 us is exact).  Machine facts
 and the load average are printed with the numbers: the machine may be shared.
+
+Each run also reports the CPU time per cycle of the controller, the simulated drive and the API
+(its analysis workers included), from the processes' own accounting in ``/proc``: how much of a
+core each needs at 100 Hz, and so the headroom for a faster cycle.  ``--repeat N`` measures every
+scenario N times in a row and summarises each: all its p99 values, their median and in how many
+runs the targets were met (0 missed ticks, 0 link errors, no FAULT, p99 <= 500 us, and for a at
+least 1,000 status requests/s).  Under load one 18 s window differs from the next about as much
+as the configurations differ from each other, so one run of a scenario says little.
 """
 
 from __future__ import annotations
@@ -169,6 +177,50 @@ class Serve:
         self.proc.stdout.close()
 
 
+def _process_cpu_s(pid: int) -> float:
+    """CPU time (user and system) used so far by every thread of one process; 0 once it is gone."""
+    total = 0
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return 0.0
+    for tid in tasks:
+        try:
+            fields = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the thread ended meanwhile
+            continue
+        total += int(fields[11]) + int(fields[12])  # utime, stime in clock ticks
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def _descendants(pid: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                parent = int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                continue
+            children.setdefault(parent, []).append(int(entry))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def cpu_times(serve: Serve) -> dict:
+    """CPU seconds used so far by the controller, the simulated drive and the API (with its
+    analysis workers), read from /proc; empty where /proc is not Linux's."""
+    if not Path("/proc/self/task").is_dir() or len(serve.children) < 2:
+        return {}
+    drive, controller = serve.children[:2]
+    api = [serve.proc.pid] + [p for p in _descendants(serve.proc.pid) if p not in (drive, controller)]
+    return {"controller": _process_cpu_s(controller), "drive": _process_cpu_s(drive),
+            "api": sum(_process_cpu_s(p) for p in api)}
+
+
 def scrape(http) -> dict:
     """The lateness histogram (cumulative bucket counts by upper bound) and the counters."""
     text = http.get("/metrics").text
@@ -264,6 +316,7 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
         try:
             time.sleep(1.0 if busy else 0.0)  # the busy loops at full speed first
             before = scrape(root)
+            cpu_before = cpu_times(serve)
             for p in helpers:
                 p.stdin.write("go\n")
                 p.stdin.flush()
@@ -275,6 +328,7 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
                 state = root.get("/api/v1/status").json()["state"]
                 faulted = faulted or state == "FAULT"
             after = scrape(root)
+            cpu_after = cpu_times(serve)
             status = root.get("/api/v1/status").json()
             results = [json.loads(p.communicate(timeout=600)[0].strip().splitlines()[-1]) for p in helpers]
         finally:
@@ -282,6 +336,12 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
                 p.kill()
                 p.wait()
     out = window(before, after)
+    if out.get("cycles"):
+        # CPU time per cycle, the processes' own accounting (it includes the kernel's work on
+        # their behalf: a socket write that wakes the other end is most of a cycle's cost here).
+        for name in cpu_after:
+            if name in cpu_before:
+                out[f"{name}_cpu_us_per_cycle"] = 1e6 * (cpu_after[name] - cpu_before[name]) / out["cycles"]
     out |= {"scenario": kind, "busy_loops": busy, "state_at_end": status["state"], "fault_seen": faulted,
             "fault_reason": status["fault"], "load_average_1min": max(load_before, load_average()),
             "realtime_priority": (status.get("controller") or {}).get("process", {}).get("realtime_priority"),
@@ -319,7 +379,12 @@ def main(argv=None) -> int:
                              "of the API process, and in their worker process at nice 10")
     parser.add_argument("--no-compare-latency", dest="compare_latency", action="store_false",
                         help="skip baseline and c again with cycle.cpu_wakeup_latency_us 0 (needs root)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="measure each scenario this many times in a row (default 1): one 18 s window "
+                             "under load varies from the next about as much as the configurations differ")
     args = parser.parse_args(argv)
+    if args.repeat < 1:
+        parser.error("--repeat must be at least 1")
     kinds = args.scenarios.split(",")
     runs = []
     with tempfile.TemporaryDirectory(prefix="xymount-bench-") as tmp:
@@ -373,36 +438,81 @@ def main(argv=None) -> int:
                                       headers={"Authorization": f"Bearer {serve.token}"}) as http:
                         track_a_star(http)
                     time.sleep(2.0)  # warm-up
-                else:
-                    with httpx.Client(base_url=serve.url + "/api/v1", timeout=30,
-                                      headers={"Authorization": f"Bearer {serve.token}"}) as http:
-                        if http.get("/status").json()["state"] == "FAULT":  # each scenario starts tracking
-                            http.post("/reset").raise_for_status()
-                            track_a_star(http, model=False)
-                            time.sleep(2.0)
-                result = measure(serve, "none" if load in ("baseline", "d") else load, args.duration, files,
-                                 busy=load == "d")
-                result["scenario"] = kind
-                result["configuration"] = overrides or {}
-                runs.append(result)
-                if not args.json:
-                    p99 = result.get("lateness_p99_us")
-                    print(f"{kind:10s} lateness p99 {p99 if p99 is None else round(p99):>6} us, "
-                          f">500 us {100 * result.get('share_later_than_500_us', 0):.2f}%, "
-                          f"missed {result.get('missed_ticks', 0):.0f}, link errors {result.get('link_errors', 0):.0f}, "
-                          f"extrapolated {result.get('extrapolated_readings', 0):.0f}, state {result['state_at_end']}"
-                          + (f", status {result['status_rps']:.0f} req/s" if "status_rps" in result else "")
-                          + (f", workbench {result['workbench_calls']}" if "workbench_calls" in result else "")
-                          + f", load {result['load_average_1min']:.1f}", flush=True)
+                for repeat in range(args.repeat):
+                    restart_tracking_after_fault(serve)  # each measurement starts tracking
+                    result = measure(serve, "none" if load in ("baseline", "d") else load, args.duration, files,
+                                     busy=load == "d")
+                    result["scenario"] = kind
+                    result["repeat"] = repeat
+                    result["configuration"] = overrides or {}
+                    result["met_targets"] = met_targets(result)
+                    runs.append(result)
+                    if not args.json:
+                        print(describe(kind, result), flush=True)
         finally:  # never leave the service (and its controller and drive) running
             if serve is not None:
                 serve.stop()
-    report = {"machine": machine_facts(), "rate_hz": 100.0, "duration_s": args.duration, "runs": runs}
+    report = {"machine": machine_facts(), "rate_hz": 100.0, "duration_s": args.duration, "repeat": args.repeat,
+              "runs": runs}
+    if args.repeat > 1:
+        report["summary"] = summarise(runs)
     if args.json:
         print(json.dumps(report, indent=2))
     else:
+        for kind, line in report.get("summary", {}).items():
+            print(f"{kind:10s} over {line['runs']} runs: lateness p99 {line['lateness_p99_us']} us "
+                  f"(median {line['median_p99_us']}), targets met in {line['met']} of {line['runs']}")
         print(json.dumps(report["machine"]))
     return 0
+
+
+def restart_tracking_after_fault(serve: Serve) -> None:
+    """After a FAULT (a measurement that failed its targets), reset and track the star again."""
+    import httpx
+
+    with httpx.Client(base_url=serve.url + "/api/v1", timeout=30,
+                      headers={"Authorization": f"Bearer {serve.token}"}) as http:
+        if http.get("/status").json()["state"] == "FAULT":
+            http.post("/reset").raise_for_status()
+            track_a_star(http, model=False)
+            time.sleep(2.0)
+
+
+def met_targets(result: dict) -> bool:
+    """The issue's targets at 100 Hz: 0 missed ticks, 0 link errors, no FAULT, lateness p99 <= 500 us
+    (and for a, at least 1,000 status requests/s)."""
+    p99 = result.get("lateness_p99_us")
+    ok = (p99 is not None and p99 <= 500.0 and not result.get("missed_ticks") and not result.get("link_errors")
+          and not result.get("fault_seen"))
+    if result.get("scenario") == "a":
+        ok = ok and result.get("status_rps", 0.0) >= 1000.0
+    return bool(ok)
+
+
+def describe(kind: str, result: dict) -> str:
+    p99 = result.get("lateness_p99_us")
+    cpu = [f"{name} {result[f'{name}_cpu_us_per_cycle']:.0f}" for name in ("controller", "drive", "api")
+           if f"{name}_cpu_us_per_cycle" in result]
+    return (f"{kind:10s} lateness p99 {p99 if p99 is None else round(p99):>6} us, "
+            f">500 us {100 * result.get('share_later_than_500_us', 0):.2f}%, "
+            f"missed {result.get('missed_ticks', 0):.0f}, link errors {result.get('link_errors', 0):.0f}, "
+            f"extrapolated {result.get('extrapolated_readings', 0):.0f}, state {result['state_at_end']}"
+            + (f", status {result['status_rps']:.0f} req/s" if "status_rps" in result else "")
+            + (f", workbench {result['workbench_calls']}" if "workbench_calls" in result else "")
+            + (f", CPU us per cycle: {', '.join(cpu)}" if cpu else "")
+            + f", load {result['load_average_1min']:.1f}")
+
+
+def summarise(runs: list[dict]) -> dict:
+    """Per scenario over its repeats: every p99 in order of size, the median, how many met the targets."""
+    out: dict[str, dict] = {}
+    for kind in dict.fromkeys(r["scenario"] for r in runs):
+        mine = [r for r in runs if r["scenario"] == kind]
+        p99s = sorted(round(r["lateness_p99_us"]) if r.get("lateness_p99_us") is not None else float("inf")
+                      for r in mine)
+        out[kind] = {"runs": len(mine), "lateness_p99_us": p99s, "median_p99_us": p99s[len(p99s) // 2],
+                     "met": sum(r["met_targets"] for r in mine)}
+    return out
 
 
 if __name__ == "__main__":
