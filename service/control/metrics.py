@@ -1,7 +1,12 @@
 """Metrics kept by the command cycle: lateness, overruns, missed ticks, link errors, stage times.
 
 Recording is allocation-free (preallocated ring buffers of the last :data:`WINDOW` cycles);
-percentiles are computed only when asked (by ``GET /status`` or the benchmark).
+percentiles are computed only when asked.  Each ring's come from one sort of its values: the
+controller process computes all of them every half second on the event loop that also runs the
+cycle, and there a sort of a full window (about 0.1 ms; 0.7 ms for all nine rings) is what
+``numpy.percentile`` is not (0.45 ms a ring, 4 ms for all nine on a quiet machine, more on a busy
+one: under real-time scheduling a step that long between two cycles made some runs late,
+bench/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -31,22 +36,42 @@ class Ring:
     def values(self) -> np.ndarray:
         return self.data[: self.n] if self.n < self.data.shape[0] else self.data
 
-    def summary_us(self) -> dict:
+    def stats(self) -> tuple[int, float, float, float] | None:
+        """(count, p50, p99, max) of the values held, or None when there are none."""
         v = self.values()
         if v.size == 0:
+            return None
+        ordered = np.sort(v)
+        return int(ordered.size), _percentile(ordered, 50.0), _percentile(ordered, 99.0), float(ordered[-1])
+
+    def summary_us(self) -> dict:
+        stats = self.stats()
+        if stats is None:
             return {"p50_us": None, "p99_us": None, "max_us": None}
-        p50, p99 = np.percentile(v, [50, 99])
-        return {"p50_us": float(p50) * 1e6, "p99_us": float(p99) * 1e6, "max_us": float(v.max()) * 1e6}
+        _, p50, p99, top = stats
+        return {"p50_us": p50 * 1e6, "p99_us": p99 * 1e6, "max_us": top * 1e6}
 
     def summary(self, unit: str = "arcsec") -> dict:
-        v = self.values()
-        if v.size == 0:
+        stats = self.stats()
+        if stats is None:
             return {"n": 0, f"p50_{unit}": None, f"p99_{unit}": None, f"max_{unit}": None}
-        p50, p99 = np.percentile(v, [50, 99])
-        return {"n": int(v.size), f"p50_{unit}": float(p50), f"p99_{unit}": float(p99), f"max_{unit}": float(v.max())}
+        n, p50, p99, top = stats
+        return {"n": n, f"p50_{unit}": p50, f"p99_{unit}": p99, f"max_{unit}": top}
 
     def clear(self) -> None:
         self.n = self.i = 0
+
+
+def _percentile(ordered: np.ndarray, q: float) -> float:
+    """The q-th percentile of sorted values, as ``numpy.percentile`` computes it by default
+    (linear interpolation between the two nearest ranks)."""
+    position = q / 100.0 * (ordered.size - 1)
+    low = int(position)
+    high = min(low + 1, ordered.size - 1)
+    a, b = float(ordered[low]), float(ordered[high])
+    t = position - low
+    # numpy's own interpolation, rounding included: from the nearer end of the interval.
+    return b - (b - a) * (1.0 - t) if t >= 0.5 else a + (b - a) * t
 
 
 class CycleMetrics:
