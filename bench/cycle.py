@@ -162,6 +162,13 @@ class Serve:
         if self.url is None or self.token is None:
             raise SystemExit("xymount serve --simulator did not start")
 
+    def api_client(self):
+        """An HTTP client for ``/api/v1`` with the service's token."""
+        import httpx
+
+        return httpx.Client(base_url=self.url + "/api/v1", timeout=30,
+                            headers={"Authorization": f"Bearer {self.token}"})
+
     def stop(self) -> None:
         self.proc.send_signal(signal.SIGINT)
         try:
@@ -177,6 +184,11 @@ class Serve:
         self.proc.stdout.close()
 
 
+def _stat_fields(path: str) -> list[str]:
+    """The fields of a /proc .../stat file after the command name (which may hold spaces)."""
+    return Path(path).read_text().rsplit(")", 1)[1].split()
+
+
 def _process_cpu_s(pid: int) -> float:
     """CPU time (user and system) used so far by every thread of one process; 0 once it is gone."""
     total = 0
@@ -186,7 +198,7 @@ def _process_cpu_s(pid: int) -> float:
         return 0.0
     for tid in tasks:
         try:
-            fields = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+            fields = _stat_fields(f"/proc/{pid}/task/{tid}/stat")
         except OSError:  # the thread ended meanwhile
             continue
         total += int(fields[11]) + int(fields[12])  # utime, stime in clock ticks
@@ -198,7 +210,7 @@ def _descendants(pid: int) -> list[int]:
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             try:
-                parent = int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1])
+                parent = int(_stat_fields(f"/proc/{entry}/stat")[1])
             except OSError:
                 continue
             children.setdefault(parent, []).append(int(entry))
@@ -339,9 +351,8 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
     if out.get("cycles"):
         # CPU time per cycle, the processes' own accounting (it includes the kernel's work on
         # their behalf: a socket write that wakes the other end is most of a cycle's cost here).
-        for name in cpu_after:
-            if name in cpu_before:
-                out[f"{name}_cpu_us_per_cycle"] = 1e6 * (cpu_after[name] - cpu_before[name]) / out["cycles"]
+        for name, spent in cpu_after.items():
+            out[f"{name}_cpu_us_per_cycle"] = 1e6 * (spent - cpu_before[name]) / out["cycles"]
     out |= {"scenario": kind, "busy_loops": busy, "state_at_end": status["state"], "fault_seen": faulted,
             "fault_reason": status["fault"], "load_average_1min": max(load_before, load_average()),
             "realtime_priority": (status.get("controller") or {}).get("process", {}).get("realtime_priority"),
@@ -390,8 +401,6 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="xymount-bench-") as tmp:
         tmp = Path(tmp)
         files = {"diagnose": REPO / "examples" / "xy_flexure_run.csv", "fit": fit_csv(tmp / "fit-20000.csv")}
-        import httpx
-
         from service.config import SIMULATOR_SITE
 
         # (name, load, configuration sections or None for the defaults): runs with a
@@ -434,8 +443,7 @@ def main(argv=None) -> int:
                     serve_config = overrides
                     config = None if overrides is None else {"site": SIMULATOR_SITE, **overrides}
                     serve = Serve(tmp / f"data-{kind}", config)
-                    with httpx.Client(base_url=serve.url + "/api/v1", timeout=30,
-                                      headers={"Authorization": f"Bearer {serve.token}"}) as http:
+                    with serve.api_client() as http:
                         track_a_star(http)
                     time.sleep(2.0)  # warm-up
                 for repeat in range(args.repeat):
@@ -467,11 +475,8 @@ def main(argv=None) -> int:
 
 
 def restart_tracking_after_fault(serve: Serve) -> None:
-    """After a FAULT (a measurement that failed its targets), reset and track the star again."""
-    import httpx
-
-    with httpx.Client(base_url=serve.url + "/api/v1", timeout=30,
-                      headers={"Authorization": f"Bearer {serve.token}"}) as http:
+    """If the mount is in FAULT (the last measurement ended there), reset it and track the star again."""
+    with serve.api_client() as http:
         if http.get("/status").json()["state"] == "FAULT":
             http.post("/reset").raise_for_status()
             track_a_star(http, model=False)
