@@ -513,8 +513,10 @@ def summarise(runs: list[dict]) -> dict:
     out: dict[str, dict] = {}
     for kind in dict.fromkeys(r["scenario"] for r in runs):
         mine = [r for r in runs if r["scenario"] == kind]
-        p99s = sorted(round(r["lateness_p99_us"]) if r.get("lateness_p99_us") is not None else float("inf")
-                      for r in mine)
+        # A p99 above the histogram's last bucket is not known (None, JSON null, as in the run's
+        # own row): it sorts after every known one, so the median is None once they are half.
+        known = sorted(round(r["lateness_p99_us"]) for r in mine if r.get("lateness_p99_us") is not None)
+        p99s = known + [None] * (len(mine) - len(known))
         out[kind] = {"runs": len(mine), "lateness_p99_us": p99s, "median_p99_us": p99s[len(p99s) // 2],
                      "met": sum(r["met_targets"] for r in mine)}
     return out

@@ -1,5 +1,6 @@
 """The arithmetic of bench/cycle.py: what it reports must be what the service measured."""
 
+import json
 import os
 import sys
 
@@ -69,7 +70,17 @@ def test_the_summary_gives_every_run_and_counts_the_ones_that_met():
     runs.append(_run(scenario="a", p99=None) | {"met_targets": False})
     summary = cycle.summarise(runs)
     assert summary["c"] == {"runs": 3, "lateness_p99_us": [310, 480, 620], "median_p99_us": 480, "met": 2}
-    assert summary["a"]["lateness_p99_us"] == [float("inf")]
+    assert summary["a"]["lateness_p99_us"] == [None]
+    assert summary["a"]["median_p99_us"] is None
+
+
+def test_a_p99_above_the_last_bucket_sorts_last_and_the_summary_is_strict_json():
+    runs = [_run(p99=p) | {"met_targets": False} for p in (None, 620.0, None)]
+    summary = cycle.summarise(runs)
+    assert summary["c"]["lateness_p99_us"] == [620, None, None]
+    assert summary["c"]["median_p99_us"] is None
+    text = json.dumps(summary, allow_nan=False)  # raises on Infinity or NaN
+    assert json.loads(text) == summary
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
