@@ -42,7 +42,9 @@ and the load average are printed with the numbers: the machine may be shared.
 
 Each run also reports the CPU time per cycle of the controller, the simulated drive and the API
 (its analysis workers included), from the processes' own accounting in ``/proc``: how much of a
-core each needs at 100 Hz, and so the headroom for a faster cycle.  ``--repeat N`` measures every
+core each needs at 100 Hz, and so the headroom for a faster cycle.  On a virtual machine it also
+reports the host's steal (``/proc/stat``): the share of the window in which the host ran something
+else while a virtual CPU had work, which no setting inside the machine can win back.  ``--repeat N`` measures every
 scenario N times in a row and summarises each: all its p99 values, their median and in how many
 runs the targets were met (0 missed ticks, 0 link errors, no FAULT, p99 <= 500 us, and for a at
 least 1,000 status requests/s).  Under load one 18 s window differs from the next about as much
@@ -233,6 +235,22 @@ def cpu_times(serve: Serve) -> dict:
             "api": sum(_process_cpu_s(p) for p in api)}
 
 
+def machine_steal() -> tuple[int, int] | None:
+    """(steal, total) clock ticks of all CPUs so far, from /proc/stat; None where it is not Linux's.
+
+    Steal is the time a virtual machine's host ran something else while one of its virtual CPUs
+    had work: a cycle due then waits for the host, whatever the scheduler inside decides.
+    """
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    except OSError:
+        return None
+    if fields[0] != "cpu" or len(fields) < 9:
+        return None
+    ticks = [int(x) for x in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    return ticks[7], sum(ticks)
+
+
 def scrape(http) -> dict:
     """The lateness histogram (cumulative bucket counts by upper bound) and the counters."""
     text = http.get("/metrics").text
@@ -328,7 +346,7 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
         try:
             time.sleep(1.0 if busy else 0.0)  # the busy loops at full speed first
             before = scrape(root)
-            cpu_before = cpu_times(serve)
+            cpu_before, steal_before = cpu_times(serve), machine_steal()
             for p in helpers:
                 p.stdin.write("go\n")
                 p.stdin.flush()
@@ -340,7 +358,7 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
                 state = root.get("/api/v1/status").json()["state"]
                 faulted = faulted or state == "FAULT"
             after = scrape(root)
-            cpu_after = cpu_times(serve)
+            cpu_after, steal_after = cpu_times(serve), machine_steal()
             status = root.get("/api/v1/status").json()
             results = [json.loads(p.communicate(timeout=600)[0].strip().splitlines()[-1]) for p in helpers]
         finally:
@@ -353,6 +371,8 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
         # their behalf: a socket write that wakes the other end is most of a cycle's cost here).
         for name, spent in cpu_after.items():
             out[f"{name}_cpu_us_per_cycle"] = 1e6 * (spent - cpu_before[name]) / out["cycles"]
+    if steal_before and steal_after and steal_after[1] > steal_before[1]:
+        out["steal_share"] = (steal_after[0] - steal_before[0]) / (steal_after[1] - steal_before[1])
     out |= {"scenario": kind, "busy_loops": busy, "state_at_end": status["state"], "fault_seen": faulted,
             "fault_reason": status["fault"], "load_average_1min": max(load_before, load_average()),
             "realtime_priority": (status.get("controller") or {}).get("process", {}).get("realtime_priority"),
@@ -390,6 +410,9 @@ def main(argv=None) -> int:
                              "of the API process, and in their worker process at nice 10")
     parser.add_argument("--no-compare-latency", dest="compare_latency", action="store_false",
                         help="skip baseline and c again with cycle.cpu_wakeup_latency_us 0 (needs root)")
+    parser.add_argument("--no-compare-cpus", dest="compare_cpus", action="store_false",
+                        help="skip c-any-cpu: c again with the controller and the analysis workers on any CPU "
+                             "(cycle.cpu and api.analysis_cpus none)")
     parser.add_argument("--repeat", type=int, default=1,
                         help="measure each scenario this many times in a row (default 1): one 18 s window "
                              "under load varies from the next about as much as the configurations differ")
@@ -412,6 +435,10 @@ def main(argv=None) -> int:
             # c under real-time scheduling: what is left is the kernel's own (sections it does
             # not preempt, the host's scheduling of the virtual CPUs), not the scheduler policy.
             plan += [("c-realtime", "c", {"cycle": {"realtime_priority": args.realtime_priority}})]
+        if "c" in kinds and args.compare_cpus:
+            # Where the processes run: by default the controller on a CPU of its own choosing
+            # and the analysis workers on the others; here, as before, every process anywhere.
+            plan += [("c-any-cpu", "c", {"cycle": {"cpu": None}, "api": {"analysis_cpus": None}})]
         if "c" in kinds and args.compare_slice:
             plan += [("c-default-slice", "c", {"cycle": {"slice_us": None}})]
         if "c" in kinds and args.compare_nice:
@@ -505,6 +532,7 @@ def describe(kind: str, result: dict) -> str:
             + (f", status {result['status_rps']:.0f} req/s" if "status_rps" in result else "")
             + (f", workbench {result['workbench_calls']}" if "workbench_calls" in result else "")
             + (f", CPU us per cycle: {', '.join(cpu)}" if cpu else "")
+            + (f", host steal {100 * result['steal_share']:.1f}%" if "steal_share" in result else "")
             + f", load {result['load_average_1min']:.1f}")
 
 

@@ -15,7 +15,7 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -23,6 +23,10 @@ from service.errors import ConfigError
 
 TOKEN_ENV = "XYMOUNT_TOKEN"
 LINK_SCHEMES = ("modbus-tcp", "modbus-rtu", "serial", "serial-tcp")
+
+
+#: A CPU number as Linux counts them (``os.sched_setaffinity``).
+CpuNumber = Annotated[int, Field(ge=0, le=1023)]
 
 
 class _Strict(BaseModel):
@@ -204,9 +208,12 @@ class CycleConfig(_Strict):
         description="hold every CPU to this wake-up latency while the controller runs (PM QoS, "
                     "/dev/cpu_dma_latency; 0: idle CPUs poll instead of sleeping, which costs power); "
                     "none: leave the CPUs' idle states alone.  Needs root; refused, the controller warns")
-    cpu: int | None = Field(
-        default=None, ge=0, le=1023,
-        description="pin the controller process to this CPU (none: any CPU); the API process is not pinned")
+    cpu: CpuNumber | Literal["auto"] | None = Field(
+        default="auto",
+        description="pin the controller process to this CPU.  auto (the default): the highest-numbered CPU "
+                    "the service may use, on a machine with two or more (none on one), so that the analysis "
+                    "workers can be kept off it (api.analysis_cpus); none: any CPU.  The API process is not "
+                    "pinned")
     lock_memory: bool = Field(
         default=True,
         description="lock the controller process's memory (mlockall) so no page of it is swapped out "
@@ -247,6 +254,12 @@ class ApiConfig(_Strict):
         default=0, ge=0, le=19,
         description="nice value of the analysis processes (0-19); the runs of docs/service.md found the "
                     "cycle later with 10 or 19 than with 0, so the default leaves them ordinary")
+    analysis_cpus: Annotated[list[CpuNumber], Field(min_length=1, max_length=1024)] | Literal["auto"] | None = Field(
+        default="auto",
+        description="CPUs the analysis worker processes may run on.  auto (the default): every CPU the "
+                    "service may use but the controller's (cycle.cpu), when one is left; a list of CPU "
+                    "numbers; none: any CPU.  A fit is pure computation that the kernel does not preempt "
+                    "for a woken controller until its time slice ends (docs/service.md, measured)")
     analysis_blas_threads: int = Field(
         default=1, ge=1, le=256,
         description="threads the linear algebra library may use for one fit or diagnosis; 1 leaves the "

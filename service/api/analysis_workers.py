@@ -12,6 +12,12 @@ algebra thread each (``api.analysis_blas_threads``).  A higher nice value looks 
 give the command cycle the CPU sooner, but the benchmark's runs found the cycle *later* with
 the workers at nice 10 or 19 than at 0 (docs/service.md), so the default leaves them ordinary.
 
+What does help is where they run (``api.analysis_cpus``): by default on every CPU but the
+controller's (``cycle.cpu``, by default the highest-numbered one).  A fit is pure computation,
+and the kernel, asked to run a woken controller, lets it finish its time slice first when it is
+owed CPU time; on the controller's own CPU that was up to one scheduler tick (4 ms at 250 Hz),
+the largest single cause of late cycles in the benchmark's scenario c (docs/service.md).
+
 ``api.analysis_workers`` processes (default 1, so a second core stays for the cycle and the drive
 link) are started from a *forkserver*: a clean process that has imported the analysis code once,
 so a worker starts in milliseconds and inherits none of the API's threads or sockets.  The pool
@@ -51,16 +57,18 @@ _preload_lock = threading.Lock()
 _preload_set = False
 
 
-def _init_worker(api_pid: int, nice: int, blas_threads: int) -> None:
+def _init_worker(api_pid: int, nice: int, blas_threads: int, cpus: frozenset[int] | None = None) -> None:
     """Runs first in every worker process."""
     # A Ctrl-C in the terminal reaches every process of ``serve``'s process group; ``serve``
     # itself stops the pool in order, so a worker must not die of it half-way.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _exit_with(api_pid)
-    from service.control.scheduling import limit_blas_threads, lower_priority
+    from service.control.scheduling import keep_to_cpus, limit_blas_threads, lower_priority
 
     lower_priority(nice)
     limit_blas_threads(blas_threads)
+    if cpus:
+        keep_to_cpus(set(cpus), "analysis worker")
 
 
 def _exit_with(api_pid: int) -> None:
@@ -114,10 +122,13 @@ def _warm_up() -> int:
 class AnalysisWorkers:
     """The worker processes of one API process (``app.state.analysis``)."""
 
-    def __init__(self, workers: int = 1, nice: int = 0, blas_threads: int = 1) -> None:
+    def __init__(self, workers: int = 1, nice: int = 0, blas_threads: int = 1,
+                 cpus: set[int] | None = None) -> None:
         self.workers = int(workers)
         self.nice = int(nice)
         self.blas_threads = int(blas_threads)
+        #: The CPUs the workers may run on (None: any), ``api.analysis_cpus`` resolved.
+        self.cpus = frozenset(cpus) if cpus else None
         self._executor: concurrent.futures.ProcessPoolExecutor | None = None
         self._lock = threading.Lock()
         self._closed = False
@@ -157,7 +168,7 @@ class AnalysisWorkers:
                         _preload_set = True
                 self._executor = concurrent.futures.ProcessPoolExecutor(
                     max_workers=self.workers, mp_context=context, initializer=_init_worker,
-                    initargs=(os.getpid(), self.nice, self.blas_threads))
+                    initargs=(os.getpid(), self.nice, self.blas_threads, self.cpus))
             return self._executor
 
     def _submit(self, fn, *args) -> tuple:

@@ -36,6 +36,7 @@ from service.api.analysis_workers import AnalysisWorkers
 from service.api.guard import (AnalysisSlots, ErrorBoundary, RequestLimits, document_errors, error_body,
                                error_kind, error_response, log_failure, status_for)
 from service.config import ServiceConfig
+from service.control.scheduling import analysis_cpus
 from service.errors import InputError, XymountError
 
 log = logging.getLogger(__name__)
@@ -302,7 +303,8 @@ def create_app(config: ServiceConfig, *, token: str, controller_socket: str | os
     app.state.audit = None
     app.state.analysis_slots = AnalysisSlots(config.api.max_concurrent_analyses, config.api.analysis_retry_after_s)
     app.state.analysis = AnalysisWorkers(config.api.analysis_workers, config.api.analysis_nice,
-                                         config.api.analysis_blas_threads)
+                                         config.api.analysis_blas_threads,
+                                         analysis_cpus(config.api.analysis_cpus, config.cycle.cpu))
     install_error_handlers(app)
     from service.api.routes import build_router
 

@@ -60,6 +60,66 @@ def use_realtime_scheduling(priority: int) -> bool:
     return True
 
 
+def usable_cpus() -> set[int] | None:
+    """The CPUs this process may run on (its affinity mask), or None where the OS cannot say."""
+    try:
+        return set(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+
+
+def controller_cpu(setting, usable: set[int] | None = None) -> int | None:
+    """The CPU ``cycle.cpu`` asks for: a number as it is, None as None, and ``"auto"`` the
+    highest-numbered CPU this process may use when it may use two or more (None on one).
+
+    The API process and the controller (its child, with the same mask) both call this, so the
+    analysis workers know which CPU to stay off without being told.  The highest number because
+    many systems send device interrupts to CPU 0 first.
+    """
+    if setting != "auto":
+        return setting
+    usable = usable_cpus() if usable is None else usable
+    if not usable or len(usable) < 2:
+        return None
+    return max(usable)
+
+
+def analysis_cpus(setting, cycle_setting, usable: set[int] | None = None) -> set[int] | None:
+    """The CPUs ``api.analysis_cpus`` gives the analysis workers, None for any CPU.
+
+    ``"auto"``: every CPU this process may use but the controller's (``cycle.cpu``, resolved as
+    :func:`controller_cpu` does), when at least one is left; otherwise None.
+    """
+    if setting is None:
+        return None
+    if setting != "auto":
+        return set(setting)
+    usable = usable_cpus() if usable is None else usable
+    cpu = controller_cpu(cycle_setting, usable)
+    if not usable or cpu is None or cpu not in usable or len(usable) < 2:
+        return None
+    return usable - {cpu}
+
+
+def keep_to_cpus(cpus: set[int], what: str) -> bool:
+    """Run every thread of this process on ``cpus`` only; warn and carry on if refused."""
+    try:
+        for tid in _threads():
+            try:
+                os.sched_setaffinity(tid, cpus)
+            except ProcessLookupError:
+                continue
+    except (AttributeError, OSError) as exc:
+        log.warning("cannot keep the %s to CPUs %s: %s; it runs on any CPU", what, _cpu_list(cpus), exc)
+        return False
+    log.info("the %s runs on CPUs %s", what, _cpu_list(cpus))
+    return True
+
+
+def _cpu_list(cpus) -> str:
+    return ", ".join(str(c) for c in sorted(cpus))
+
+
 def pin_to_cpu(cpu: int) -> bool:
     """Run every thread of this process on one CPU (``cycle.cpu``); warn and carry on if refused."""
     try:
@@ -247,7 +307,7 @@ def tune_process(cycle_config) -> dict:
     * ``gc.freeze()``: everything imported by now lives as long as the process; moving it out of
       the collector's reach keeps full collections, which would otherwise scan it all, short.
     * switch interval 1 ms: another thread (there are few) hands the interpreter back quickly.
-    * ``cycle.cpu``: pin to that CPU; ``cycle.realtime_priority``: SCHED_FIFO at that priority;
+    * ``cycle.cpu``: pin to that CPU (``"auto"``: :func:`controller_cpu`); ``cycle.realtime_priority``: SCHED_FIFO at that priority;
       ``cycle.lock_memory``: mlockall; ``cycle.slice_us``: a short fair-scheduler slice;
       ``cycle.cpu_wakeup_latency_us``: hold the CPUs' wake-up latency (PM QoS).
     * the linear algebra library runs on one thread (:func:`limit_blas_threads`).
@@ -260,7 +320,7 @@ def tune_process(cycle_config) -> dict:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     achieved = {"gc_frozen": True, "switch_interval_s": SWITCH_INTERVAL_S, "cpu": None,
                 "realtime_priority": 0, "memory_locked": False}
-    cpu = getattr(cycle_config, "cpu", None)
+    cpu = controller_cpu(getattr(cycle_config, "cpu", None))
     if cpu is not None and pin_to_cpu(cpu):
         achieved["cpu"] = cpu
     if getattr(cycle_config, "lock_memory", False):

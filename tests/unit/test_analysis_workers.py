@@ -162,3 +162,31 @@ def test_the_worker_settings_are_bounded(api, ok):
     else:
         with pytest.raises(ValueError):
             ServiceConfig.model_validate(data)
+
+
+def _affinity() -> list[int]:
+    return sorted(os.sched_getaffinity(0))
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs a Linux machine with two or more CPUs")
+def test_workers_keep_off_the_controllers_cpu_by_default(tmp_path):
+    from service.control.scheduling import analysis_cpus, controller_cpu
+
+    config = ServiceConfig.model_validate({"site": {"latitude_deg": 40.0, "longitude_deg": 10.0},
+                                           "data_dir": str(tmp_path)})
+    cpus = analysis_cpus(config.api.analysis_cpus, config.cycle.cpu)
+    assert cpus == set(os.sched_getaffinity(0)) - {controller_cpu(config.cycle.cpu)} and cpus
+
+    async def main():
+        pool = AnalysisWorkers(workers=1, cpus=cpus)
+        try:
+            assert await pool.run(_affinity) == sorted(cpus)
+        finally:
+            await pool.close()
+        pool = AnalysisWorkers(workers=1, cpus=None)  # api.analysis_cpus: none
+        try:
+            assert await pool.run(_affinity) == sorted(os.sched_getaffinity(0))
+        finally:
+            await pool.close()
+    asyncio.run(main())

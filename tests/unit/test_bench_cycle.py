@@ -110,3 +110,15 @@ def test_descendants_finds_grandchildren(tmp_path):
         child.stdin.close()
         child.wait(30)
         child.stdout.close()
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="reads /proc/stat")
+def test_steal_is_a_part_of_the_machines_cpu_time_and_never_goes_back():
+    first = cycle.machine_steal()
+    assert first is not None
+    x = 0
+    for i in range(200000):  # some CPU time passes
+        x += i
+    second = cycle.machine_steal()
+    assert 0 <= first[0] <= first[1] and 0 <= second[0] <= second[1]
+    assert second[0] >= first[0] and second[1] >= first[1]

@@ -195,3 +195,60 @@ print(before, now, after, later, again, [n - base for n in nices()])
         pytest.skip("the tests run at a nice value too high to raise by 5")
     out = run_in_child(code)
     assert out == "[0] 5 [5] [5] 5 [5]", out
+
+
+@pytest.mark.parametrize("setting, usable, expected", [
+    ("auto", {0, 1}, 1), ("auto", {0, 1, 2, 3}, 3), ("auto", {2, 5}, 5),
+    ("auto", {0}, None),  # one CPU: nothing to keep apart
+    ("auto", set(), None), (0, {0, 1}, 0), (None, {0, 1}, None),
+])
+def test_the_controller_cpu_auto_is_the_highest_usable_one(setting, usable, expected):
+    from service.control.scheduling import controller_cpu
+
+    assert controller_cpu(setting, usable) == expected
+
+
+@pytest.mark.parametrize("setting, cycle, usable, expected", [
+    ("auto", "auto", {0, 1}, {0}), ("auto", "auto", {0, 1, 2, 3}, {0, 1, 2}),
+    ("auto", 0, {0, 1, 2}, {1, 2}),  # the controller pinned by hand: the workers keep off that one
+    ("auto", "auto", {0}, None),  # one CPU: the workers share it
+    ("auto", None, {0, 1}, None),  # the controller on any CPU: no CPU to keep off
+    ("auto", 7, {0, 1}, None),  # a controller CPU this process cannot use: nothing to take away
+    ([1], "auto", {0, 1}, {1}),  # named by hand: as named, even the controller's
+    (None, "auto", {0, 1}, None),
+])
+def test_the_analysis_cpus_auto_are_all_but_the_controllers(setting, cycle, usable, expected):
+    from service.control.scheduling import analysis_cpus
+
+    assert analysis_cpus(setting, cycle, usable) == expected
+
+
+@pytest.mark.parametrize("section, key, value, ok", [
+    ("cycle", "cpu", "auto", True), ("cycle", "cpu", 3, True), ("cycle", "cpu", None, True),
+    ("cycle", "cpu", -1, False), ("cycle", "cpu", 1024, False), ("cycle", "cpu", "any", False),
+    ("api", "analysis_cpus", [0, 2], True), ("api", "analysis_cpus", "auto", True),
+    ("api", "analysis_cpus", None, True), ("api", "analysis_cpus", [], False),
+    ("api", "analysis_cpus", [-1], False), ("api", "analysis_cpus", "all", False),
+])
+def test_the_cpu_settings_are_checked(section, key, value, ok):
+    data = {"site": {"latitude_deg": 40.0, "longitude_deg": 10.0}, section: {key: value}}
+    if ok:
+        assert getattr(getattr(ServiceConfig.model_validate(data), section), key) == value
+    else:
+        with pytest.raises(ValueError):
+            ServiceConfig.model_validate(data)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs a Linux machine with two or more CPUs")
+def test_the_controller_takes_its_cpu_by_default():
+    code = """
+import os
+from service.control.scheduling import tune_process
+from service.config import CycleConfig
+achieved = tune_process(CycleConfig(lock_memory=False, slice_us=None))
+print(achieved["cpu"], sorted(os.sched_getaffinity(0)))
+"""
+    cpu, mask = run_in_child(code).split(" ", 1)
+    assert int(cpu) == max(os.sched_getaffinity(0))
+    assert mask == f"[{cpu}]"
