@@ -212,8 +212,8 @@ class CycleConfig(_Strict):
         default="auto",
         description="pin the controller process to this CPU.  auto (the default): the highest-numbered CPU "
                     "the service may use, on a machine with two or more (none on one), so that the analysis "
-                    "workers can be kept off it (api.analysis_cpus); none: any CPU.  The API process is not "
-                    "pinned")
+                    "workers can be kept off it (api.analysis_cpus); under real-time scheduling auto leaves "
+                    "the controller on any CPU; none: any CPU.  The API process is not pinned")
     lock_memory: bool = Field(
         default=True,
         description="lock the controller process's memory (mlockall) so no page of it is swapped out "

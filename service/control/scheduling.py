@@ -307,9 +307,11 @@ def tune_process(cycle_config) -> dict:
     * ``gc.freeze()``: everything imported by now lives as long as the process; moving it out of
       the collector's reach keeps full collections, which would otherwise scan it all, short.
     * switch interval 1 ms: another thread (there are few) hands the interpreter back quickly.
-    * ``cycle.cpu``: pin to that CPU (``"auto"``: :func:`controller_cpu`); ``cycle.realtime_priority``: SCHED_FIFO at that priority;
-      ``cycle.lock_memory``: mlockall; ``cycle.slice_us``: a short fair-scheduler slice;
-      ``cycle.cpu_wakeup_latency_us``: hold the CPUs' wake-up latency (PM QoS).
+    * ``cycle.lock_memory``: mlockall; ``cycle.slice_us``: a short fair-scheduler slice;
+      ``cycle.cpu_wakeup_latency_us``: hold the CPUs' wake-up latency (PM QoS);
+      ``cycle.realtime_priority``: SCHED_FIFO at that priority.
+    * ``cycle.cpu``: pin to that CPU; ``"auto"`` (:func:`controller_cpu`) only under ordinary
+      scheduling, where it keeps the analysis workers off the controller's CPU.
     * the linear algebra library runs on one thread (:func:`limit_blas_threads`).
     """
     # The cycle's numerics are a few small vectors: threads would only spin beside it (and under
@@ -320,9 +322,6 @@ def tune_process(cycle_config) -> dict:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     achieved = {"gc_frozen": True, "switch_interval_s": SWITCH_INTERVAL_S, "cpu": None,
                 "realtime_priority": 0, "memory_locked": False}
-    cpu = controller_cpu(getattr(cycle_config, "cpu", None))
-    if cpu is not None and pin_to_cpu(cpu):
-        achieved["cpu"] = cpu
     if getattr(cycle_config, "lock_memory", False):
         achieved["memory_locked"] = lock_memory()
     latency_us = getattr(cycle_config, "cpu_wakeup_latency_us", None)
@@ -331,8 +330,15 @@ def tune_process(cycle_config) -> dict:
     slice_us = getattr(cycle_config, "slice_us", None)
     achieved["slice_us"] = slice_us if slice_us and request_short_slice(slice_us) else None
     priority = getattr(cycle_config, "realtime_priority", 0)
-    if priority and use_realtime_scheduling(priority):
+    if priority and use_realtime_scheduling(priority):  # after the slice: sched_setattr sets SCHED_OTHER
         achieved["realtime_priority"] = priority
+    setting = getattr(cycle_config, "cpu", None)
+    # Under SCHED_FIFO the controller preempts any ordinary process the moment its timer fires,
+    # so no CPU needs to be kept for it, and unpinned the kernel can run it on whichever CPU is
+    # free first when one is held (by the host, or by kernel code that does not yield).
+    cpu = None if setting == "auto" and achieved["realtime_priority"] else controller_cpu(setting)
+    if cpu is not None and pin_to_cpu(cpu):
+        achieved["cpu"] = cpu
     return achieved
 
 

@@ -252,3 +252,24 @@ print(achieved["cpu"], sorted(os.sched_getaffinity(0)))
     cpu, mask = run_in_child(code).split(" ", 1)
     assert int(cpu) == max(os.sched_getaffinity(0))
     assert mask == f"[{cpu}]"
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs a Linux machine with two or more CPUs")
+def test_under_real_time_the_automatic_cpu_leaves_the_controller_free():
+    code = """
+import os
+from service.control.scheduling import tune_process
+from service.config import CycleConfig
+mask = sorted(os.sched_getaffinity(0))
+auto = tune_process(CycleConfig(lock_memory=False, slice_us=None, realtime_priority=5))
+named = tune_process(CycleConfig(lock_memory=False, slice_us=None, realtime_priority=5, cpu=mask[0]))
+print(auto["realtime_priority"], auto["cpu"], named["cpu"], sorted(os.sched_getaffinity(0)) == [mask[0]])
+"""
+    priority, auto_cpu, named_cpu, pinned = run_in_child(code).split()
+    first = min(os.sched_getaffinity(0))
+    if priority == "5":  # SCHED_FIFO granted: auto does not pin, a number still does
+        assert auto_cpu == "None"
+    else:  # refused: ordinary scheduling, so auto pins as always
+        assert auto_cpu == str(max(os.sched_getaffinity(0)))
+    assert named_cpu == str(first) and pinned == "True"
