@@ -13,6 +13,7 @@ controller measures against one period and against the stated worst case, with a
 from __future__ import annotations
 
 import math
+import re
 import threading
 import time
 
@@ -104,8 +105,14 @@ def test_kill_9_of_the_api_while_tracking_stops_the_axes_after_the_stated_time_a
         children = descendants(svc.api.proc.pid)
         assert children, "the API process has no analysis worker"
         killed_at = time.monotonic()
-        svc.kill_api()
-        assert not axes_at_rest(svc)  # still tracking: the controller waits client_loss_s first
+        svc.api.proc.kill()  # SIGKILL, as a crash; reaped below
+        at_rest = axes_at_rest(svc)
+        # Still tracking: the controller waits client_loss_s first.  The look must come before
+        # that time to say so; on a busy machine it may not, and the controller's own account
+        # of the wait (checked after the re-attach) still holds.
+        if time.monotonic() - killed_at < CLIENT_LOSS_S * 0.8:
+            assert not at_rest
+        svc.kill_api()  # reaps the process; returns once its output is closed, so after its worker ended
         poll(lambda: not any(alive(pid) for pid in children), "the API's analysis worker to end with it")
         poll(lambda: axes_at_rest(svc), "the controller to stop the axes")
         stopped_after = time.monotonic() - killed_at
@@ -122,6 +129,10 @@ def test_kill_9_of_the_api_while_tracking_stops_the_axes_after_the_stated_time_a
         svc.start_api()  # re-attaches to the controller that kept running
         s = svc.status()
         assert s["state"] == "IDLE" and "client lost" in s["reason"], s
+        # The controller says how long it heard nothing before it stopped the axes: at least the
+        # configured time (a few cycles more on a busy machine), never less.
+        waited = float(re.search(r"for ([0-9.]+) s \(cycle.client_loss_s", s["reason"]).group(1))
+        assert CLIENT_LOSS_S <= waited < CLIENT_LOSS_S + 2.0, s["reason"]
         assert s["controller"]["client_losses"] == 1 and s["controller"]["attached"]
         r = svc.post("/track", {"ra_deg": star.ra_deg, "dec_deg": star.dec_deg, "name": star.name})
         assert r.status_code == 200, r.text
