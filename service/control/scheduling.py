@@ -110,29 +110,19 @@ def keep_to_cpus(cpus: set[int], what: str) -> bool:
             except ProcessLookupError:
                 continue
     except (AttributeError, OSError) as exc:
-        log.warning("cannot keep the %s to CPUs %s: %s; it runs on any CPU", what, _cpu_list(cpus), exc)
+        log.warning("cannot keep the %s to %s: %s; it runs on any CPU", what, _cpu_list(cpus), exc)
         return False
-    log.info("the %s runs on CPUs %s", what, _cpu_list(cpus))
+    log.info("the %s runs on %s", what, _cpu_list(cpus))
     return True
 
 
 def _cpu_list(cpus) -> str:
-    return ", ".join(str(c) for c in sorted(cpus))
+    return ("CPU " if len(cpus) == 1 else "CPUs ") + ", ".join(str(c) for c in sorted(cpus))
 
 
 def pin_to_cpu(cpu: int) -> bool:
     """Run every thread of this process on one CPU (``cycle.cpu``); warn and carry on if refused."""
-    try:
-        for tid in _threads():
-            try:
-                os.sched_setaffinity(tid, {cpu})
-            except ProcessLookupError:
-                continue
-    except (AttributeError, OSError) as exc:
-        log.warning("cannot pin the controller to CPU %d: %s; it runs on any CPU", cpu, exc)
-        return False
-    log.info("the controller runs on CPU %d", cpu)
-    return True
+    return keep_to_cpus({cpu}, "controller")
 
 
 _SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274, "armv7l": 380, "i686": 351, "ppc64le": 355, "riscv64": 274}
