@@ -43,12 +43,13 @@ and the load average are printed with the numbers: the machine may be shared.
 Each run also reports the CPU time per cycle of the controller, the simulated drive and the API
 (its analysis workers included), from the processes' own accounting in ``/proc``: how much of a
 core each needs at 100 Hz, and so the headroom for a faster cycle.  On a virtual machine it also
-reports the host's steal (``/proc/stat``): the share of the window in which the host ran something
-else while a virtual CPU had work, which no setting inside the machine can win back.  ``--repeat N`` measures every
-scenario N times in a row and summarises each: all its p99 values, their median and in how many
-runs the targets were met (0 missed ticks, 0 link errors, no FAULT, p99 <= 500 us, and for a at
-least 1,000 status requests/s).  Under load one 18 s window differs from the next about as much
-as the configurations differ from each other, so one run of a scenario says little.
+reports the host's steal (``/proc/stat``): the share of the window in which the host ran
+something else while a virtual CPU had work, which no setting inside the machine can win back.
+``--repeat N`` measures every scenario N times in a row and summarises each: all its p99
+values, their median and in how many runs the targets were met (0 missed ticks, 0 link errors,
+no FAULT, p99 <= 500 us, and for a at least 1,000 status requests/s).  Under load one 18 s window
+differs from the next about as much as the configurations differ from each other, so one run of
+a scenario says little.
 """
 
 from __future__ import annotations

@@ -257,7 +257,8 @@ class ApiConfig(_Strict):
     analysis_cpus: Annotated[list[CpuNumber], Field(min_length=1, max_length=1024)] | Literal["auto"] | None = Field(
         default="auto",
         description="CPUs the analysis worker processes may run on.  auto (the default): every CPU the "
-                    "service may use but the controller's (cycle.cpu), when one is left; a list of CPU "
+                    "service may use but the controller's (cycle.cpu as auto picks it, even under real "
+                    "time), when one is left; a list of CPU "
                     "numbers; none: any CPU.  A fit is pure computation that the kernel does not preempt "
                     "for a woken controller until its time slice ends (docs/service.md, measured)")
     analysis_blas_threads: int = Field(

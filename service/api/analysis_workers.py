@@ -68,7 +68,7 @@ def _init_worker(api_pid: int, nice: int, blas_threads: int, cpus: frozenset[int
     lower_priority(nice)
     limit_blas_threads(blas_threads)
     if cpus:
-        keep_to_cpus(set(cpus), "analysis worker")
+        keep_to_cpus(cpus, "analysis worker")
 
 
 def _exit_with(api_pid: int) -> None:

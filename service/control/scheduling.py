@@ -88,7 +88,10 @@ def analysis_cpus(setting, cycle_setting, usable: set[int] | None = None) -> set
     """The CPUs ``api.analysis_cpus`` gives the analysis workers, None for any CPU.
 
     ``"auto"``: every CPU this process may use but the controller's (``cycle.cpu``, resolved as
-    :func:`controller_cpu` does), when at least one is left; otherwise None.
+    :func:`controller_cpu` does), when at least one is left; otherwise None.  The API process
+    cannot know whether the controller will be granted real-time scheduling (under which
+    ``"auto"`` leaves it unpinned), so the workers keep off that CPU either way; a real-time
+    controller preempts them wherever they run.
     """
     if setting is None:
         return None
@@ -96,12 +99,12 @@ def analysis_cpus(setting, cycle_setting, usable: set[int] | None = None) -> set
         return set(setting)
     usable = usable_cpus() if usable is None else usable
     cpu = controller_cpu(cycle_setting, usable)
-    if not usable or cpu is None or cpu not in usable or len(usable) < 2:
+    if cpu is None or not usable or cpu not in usable:
         return None
-    return usable - {cpu}
+    return (usable - {cpu}) or None
 
 
-def keep_to_cpus(cpus: set[int], what: str) -> bool:
+def keep_to_cpus(cpus: set[int] | frozenset[int], what: str) -> bool:
     """Run every thread of this process on ``cpus`` only; warn and carry on if refused."""
     try:
         for tid in _threads():
@@ -118,11 +121,6 @@ def keep_to_cpus(cpus: set[int], what: str) -> bool:
 
 def _cpu_list(cpus) -> str:
     return ("CPU " if len(cpus) == 1 else "CPUs ") + ", ".join(str(c) for c in sorted(cpus))
-
-
-def pin_to_cpu(cpu: int) -> bool:
-    """Run every thread of this process on one CPU (``cycle.cpu``); warn and carry on if refused."""
-    return keep_to_cpus({cpu}, "controller")
 
 
 _SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274, "armv7l": 380, "i686": 351, "ppc64le": 355, "riscv64": 274}
@@ -327,7 +325,7 @@ def tune_process(cycle_config) -> dict:
     # so no CPU needs to be kept for it, and unpinned the kernel can run it on whichever CPU is
     # free first when one is held (by the host, or by kernel code that does not yield).
     cpu = None if setting == "auto" and achieved["realtime_priority"] else controller_cpu(setting)
-    if cpu is not None and pin_to_cpu(cpu):
+    if cpu is not None and keep_to_cpus({cpu}, "controller"):
         achieved["cpu"] = cpu
     return achieved
 
