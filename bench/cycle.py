@@ -27,6 +27,10 @@ and, after a warm-up, measures each scenario for ``--duration`` seconds at 100 H
 * ``baseline-spin``, ``c-spin``, ``d-spin``: baseline, c and d (real time, two busy loops) with
   the cycle woken 300 us before each tick, polling the clock up to it (``cycle.spin_us``; off by
   default);
+* ``a-controller-nice-0``, ``c-controller-nice-0``, ``d-ordinary-controller-nice-0``: a, c and d
+  without real time again, on a ``serve`` whose controller stays at nice 0 (``cycle.nice: 0``)
+  instead of the default -10: what the controller's weight buys (it needs root or CAP_SYS_NICE;
+  without them both are at nice 0);
 * ``c-analysis-in-api``, ``c-analysis-nice-10``: c again, with the analyses in threads of the API
   process (``api.analysis_workers: 0``) instead of their worker process, and in the worker process
   at nice 10 (``api.analysis_nice``) instead of the ordinary 0;
@@ -45,7 +49,8 @@ Each run also reports the CPU time per cycle of the controller, the simulated dr
 core each needs at 100 Hz, and so the headroom for a faster cycle.  On a virtual machine it also
 reports the host's steal (``/proc/stat``): the share of the window in which the host ran
 something else while a virtual CPU had work, which no setting inside the machine can win back.
-``--repeat N`` measures every scenario N times in a row and summarises each: all its p99
+``--repeat N`` measures every scenario N times, each round on serves started afresh (with the
+controller at nice 0 one serve's runs could all be late and the next serve's all on time), and summarises each: all its p99
 values, their median and in how many runs the targets were met (0 missed ticks, 0 link errors,
 no FAULT, p99 <= 500 us, and for a at least 1,000 status requests/s).  Under load one 18 s window
 differs from the next about as much as the configurations differ from each other, so one run of
@@ -378,6 +383,7 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
             "fault_reason": status["fault"], "load_average_1min": max(load_before, load_average()),
             "realtime_priority": (status.get("controller") or {}).get("process", {}).get("realtime_priority"),
             "slice_us": (status.get("controller") or {}).get("process", {}).get("slice_us"),
+            "nice": (status.get("controller") or {}).get("process", {}).get("nice"),
             "spin_us": (status.get("controller") or {}).get("process", {}).get("spin_us"),
             "cpu_wakeup_latency_us": (status.get("controller") or {}).get("process", {}).get("cpu_wakeup_latency_us"),
             "one_transaction": status["link"].get("one_transaction")}
@@ -391,7 +397,7 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
     return out
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--duration", type=float, default=18.0, help="seconds measured per scenario (default 18)")
@@ -414,12 +420,21 @@ def main(argv=None) -> int:
     parser.add_argument("--no-compare-cpus", dest="compare_cpus", action="store_false",
                         help="skip c-any-cpu: c again with the controller and the analysis workers on any CPU "
                              "(cycle.cpu and api.analysis_cpus none)")
+    parser.add_argument("--no-compare-controller-nice", dest="compare_controller_nice", action="store_false",
+                        help="skip a-, c- and d-ordinary-controller-nice-0: those scenarios again with the "
+                             "controller at nice 0 (cycle.nice) instead of the default -10")
     parser.add_argument("--repeat", type=int, default=1,
-                        help="measure each scenario this many times in a row (default 1): one 18 s window "
-                             "under load varies from the next about as much as the configurations differ")
+                        help="measure every scenario this many times, each round on serves started afresh "
+                             "(default 1): one 18 s window under load varies from the next about as much as "
+                             "the configurations differ, and one serve from the next more")
     args = parser.parse_args(argv)
     if args.repeat < 1:
         parser.error("--repeat must be at least 1")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     kinds = args.scenarios.split(",")
     runs = []
     with tempfile.TemporaryDirectory(prefix="xymount-bench-") as tmp:
@@ -427,54 +442,24 @@ def main(argv=None) -> int:
         files = {"diagnose": REPO / "examples" / "xy_flexure_run.csv", "fit": fit_csv(tmp / "fit-20000.csv")}
         from service.config import SIMULATOR_SITE
 
-        # (name, load, configuration sections or None for the defaults): runs with a
-        # configuration of their own get a serve of their own, started after the default one's.
-        plan = [(k, k, None) for k in kinds if k in ("baseline", "a", "b", "c")]
-        if "d" in kinds:
-            plan += [("d-ordinary", "d", None), ("d", "d", {"cycle": {"realtime_priority": args.realtime_priority}})]
-        if "c" in kinds:
-            # c under real-time scheduling: what is left is the kernel's own (sections it does
-            # not preempt, the host's scheduling of the virtual CPUs), not the scheduler policy.
-            plan += [("c-realtime", "c", {"cycle": {"realtime_priority": args.realtime_priority}})]
-        if "c" in kinds and args.compare_cpus:
-            # Where the processes run: by default the controller on a CPU of its own choosing
-            # and the analysis workers on the others; here, as before, every process anywhere.
-            plan += [("c-any-cpu", "c", {"cycle": {"cpu": None}, "api": {"analysis_cpus": None}})]
-        if "c" in kinds and args.compare_slice:
-            plan += [("c-default-slice", "c", {"cycle": {"slice_us": None}})]
-        if "c" in kinds and args.compare_nice:
-            # The API process stepping back for the cycle (the default keeps it at nice 0).
-            plan += [("c-api-nice-5", "c", {"api": {"nice": 5}})]
-        if "c" in kinds and args.compare_analysis_threads:
-            # The linear algebra library's own choice: one thread per core, spinning between calls.
-            plan += [("c-analysis-threads-cores", "c", {"api": {"analysis_blas_threads": os.cpu_count() or 1}})]
-        if "c" in kinds and args.compare_spin:
-            # The early wake-up (cycle.spin_us, off by default): on a machine doing nothing
-            # else, under load, and under real time with two busy loops.
-            spin = {"cycle": {"spin_us": 300}}
-            plan += [("baseline-spin", "baseline", spin), ("c-spin", "c", spin),
-                     ("d-spin", "d", {"cycle": {"realtime_priority": args.realtime_priority, "spin_us": 300}})]
-        if "c" in kinds and args.compare_analysis_process:
-            # Where the analyses run: in threads of the API process (as before the worker
-            # processes), and in the worker process at a higher nice value.
-            plan += [("c-analysis-in-api", "c", {"api": {"analysis_workers": 0}}),
-                     ("c-analysis-nice-10", "c", {"api": {"analysis_nice": 10}})]
-        if args.compare_latency:
-            held = {"cycle": {"cpu_wakeup_latency_us": 0}}
-            plan += [(f"{k}-cpu-latency-0", k, held) for k in ("baseline", "c") if k in kinds]
+        plan = build_plan(kinds, args)
         serve, serve_config = None, None
         try:
-            for kind, load, overrides in plan:
-                if serve is None or overrides != serve_config:
-                    if serve is not None:
-                        serve.stop()
-                    serve_config = overrides
-                    config = None if overrides is None else {"site": SIMULATOR_SITE, **overrides}
-                    serve = Serve(tmp / f"data-{kind}", config)
-                    with serve.api_client() as http:
-                        track_a_star(http)
-                    time.sleep(2.0)  # warm-up
-                for repeat in range(args.repeat):
+            # Each round of the plan on serves of its own: with the controller at nice 0, whether
+            # the cycle waited for the scheduler's tick was decided once per serve (every run of one
+            # serve at 4 ms, every run of the next at 0.2 ms: docs/service.md, "The controller's
+            # weight"), so repeats on one serve would not be independent samples.
+            for repeat in range(args.repeat):
+                for kind, load, overrides in plan:
+                    if serve is None or overrides != serve_config:
+                        if serve is not None:
+                            serve.stop()
+                        serve_config = overrides
+                        config = None if overrides is None else {"site": SIMULATOR_SITE, **overrides}
+                        serve = Serve(tmp / f"data-{kind}-{repeat}", config)
+                        with serve.api_client() as http:
+                            track_a_star(http)
+                        time.sleep(2.0)  # warm-up
                     restart_tracking_after_fault(serve)  # each measurement starts tracking
                     result = measure(serve, "none" if load in ("baseline", "d") else load, args.duration, files,
                                      busy=load == "d")
@@ -485,6 +470,9 @@ def main(argv=None) -> int:
                     runs.append(result)
                     if not args.json:
                         print(describe(kind, result), flush=True)
+                if serve is not None:  # the next round starts every serve afresh
+                    serve.stop()
+                    serve, serve_config = None, None
         finally:  # never leave the service (and its controller and drive) running
             if serve is not None:
                 serve.stop()
@@ -500,6 +488,51 @@ def main(argv=None) -> int:
                   f"(median {line['median_p99_us']}), targets met in {line['met']} of {line['runs']}")
         print(json.dumps(report["machine"]))
     return 0
+
+
+def build_plan(kinds: list[str], args) -> list[tuple[str, str, dict | None]]:
+    """The runs of one round: (name, load, configuration sections or None for the defaults).
+
+    Runs with a configuration of their own get a serve of their own, started after the default one's.
+    """
+    plan = [(k, k, None) for k in kinds if k in ("baseline", "a", "b", "c")]
+    if "d" in kinds:
+        plan += [("d-ordinary", "d", None), ("d", "d", {"cycle": {"realtime_priority": args.realtime_priority}})]
+    if "c" in kinds:
+        # c under real-time scheduling: what is left is the kernel's own (sections it does
+        # not preempt, the host's scheduling of the virtual CPUs), not the scheduler policy.
+        plan += [("c-realtime", "c", {"cycle": {"realtime_priority": args.realtime_priority}})]
+    if args.compare_controller_nice:
+        # The controller at the ordinary nice 0 instead of the default -10 (cycle.nice).
+        plan += [(f"{name}-controller-nice-0", load, {"cycle": {"nice": 0}})
+                 for name, load in (("a", "a"), ("c", "c"), ("d-ordinary", "d")) if load in kinds]
+    if "c" in kinds and args.compare_cpus:
+        # Where the processes run: by default the controller on a CPU of its own choosing
+        # and the analysis workers on the others; here, as before, every process anywhere.
+        plan += [("c-any-cpu", "c", {"cycle": {"cpu": None}, "api": {"analysis_cpus": None}})]
+    if "c" in kinds and args.compare_slice:
+        plan += [("c-default-slice", "c", {"cycle": {"slice_us": None}})]
+    if "c" in kinds and args.compare_nice:
+        # The API process stepping back for the cycle (the default keeps it at nice 0).
+        plan += [("c-api-nice-5", "c", {"api": {"nice": 5}})]
+    if "c" in kinds and args.compare_analysis_threads:
+        # The linear algebra library's own choice: one thread per core, spinning between calls.
+        plan += [("c-analysis-threads-cores", "c", {"api": {"analysis_blas_threads": os.cpu_count() or 1}})]
+    if "c" in kinds and args.compare_spin:
+        # The early wake-up (cycle.spin_us, off by default): on a machine doing nothing
+        # else, under load, and under real time with two busy loops.
+        spin = {"cycle": {"spin_us": 300}}
+        plan += [("baseline-spin", "baseline", spin), ("c-spin", "c", spin),
+                 ("d-spin", "d", {"cycle": {"realtime_priority": args.realtime_priority, "spin_us": 300}})]
+    if "c" in kinds and args.compare_analysis_process:
+        # Where the analyses run: in threads of the API process (as before the worker
+        # processes), and in the worker process at a higher nice value.
+        plan += [("c-analysis-in-api", "c", {"api": {"analysis_workers": 0}}),
+                 ("c-analysis-nice-10", "c", {"api": {"analysis_nice": 10}})]
+    if args.compare_latency:
+        held = {"cycle": {"cpu_wakeup_latency_us": 0}}
+        plan += [(f"{k}-cpu-latency-0", k, held) for k in ("baseline", "c") if k in kinds]
+    return plan
 
 
 def restart_tracking_after_fault(serve: Serve) -> None:
@@ -534,6 +567,7 @@ def describe(kind: str, result: dict) -> str:
             + (f", workbench {result['workbench_calls']}" if "workbench_calls" in result else "")
             + (f", CPU us per cycle: {', '.join(cpu)}" if cpu else "")
             + (f", host steal {100 * result['steal_share']:.1f}%" if "steal_share" in result else "")
+            + (f", controller at nice {result['nice']}" if result.get("nice") is not None else "")
             + f", load {result['load_average_1min']:.1f}")
 
 

@@ -191,6 +191,13 @@ class CycleConfig(_Strict):
         description="0: ordinary scheduling; 1-99: run the service's event loop (and so the cycle) under "
                     "the Linux SCHED_FIFO real-time policy at this priority, so other processes cannot delay "
                     "a tick (needs root or CAP_SYS_NICE; without it the service warns and runs normally)")
+    nice: int | None = Field(
+        default=-10, ge=-20, le=19,
+        description="under ordinary scheduling, run the controller process at this nice value: at -10 a woken "
+                    "cycle preempts a busy process on its CPU at once instead of at the scheduler's next tick "
+                    "(up to 4 ms later); it takes no more CPU time than before (needs root, CAP_SYS_NICE or "
+                    "LimitNICE=; refused, the controller warns and keeps its nice value; none: leave it).  "
+                    "Under real-time scheduling it does nothing")
     slice_us: float | None = Field(
         default=100.0, ge=100.0, le=100000.0,
         description="ask the Linux fair scheduler (EEVDF) for time slices this short for the controller, so "

@@ -5,7 +5,7 @@ starts), after every module the cycle needs has been imported and before the cyc
 API process is not tuned: it stays an ordinary process, so that nothing it does (a fit, a burst
 of HTTP requests) can take the CPU from the cycle.
 
-Each step that needs a privilege (SCHED_FIFO needs root or CAP_SYS_NICE, ``mlockall`` needs
+Each step that needs a privilege (SCHED_FIFO and a negative nice value need root or CAP_SYS_NICE, ``mlockall`` needs
 CAP_IPC_LOCK or a large enough ``ulimit -l``) is tried, and when refused the process logs a
 warning and carries on with ordinary scheduling: a controller that refuses to start is worse
 than one that runs with more jitter.  :func:`tune_process` returns what it achieved, which the
@@ -247,6 +247,37 @@ def keep_running_in_the_background() -> None:
     signal.signal(signal.SIGTTOU, signal.SIG_IGN)
 
 
+def raise_priority(nice: int) -> bool:
+    """Set every thread of this process to the nice value ``nice`` (below 0: a larger share).
+
+    Under ordinary scheduling the weight decides whether a woken controller preempts a busy
+    process on its CPU at once or only at the next scheduler tick (4 ms at HZ 250).  The fair
+    scheduler (EEVDF) runs the woken task first only when it is *eligible* (it has not run more
+    than its share lately) and its virtual deadline is the earlier one; the controller runs a
+    few hundred microseconds, sleeps for the drive's reply and wakes again, so at nice 0 beside
+    one busy process it is often not yet eligible, or the busy process's slice ends first but
+    is noticed only at the tick.  At nice -10 the controller's weight is nine times a nice-0
+    process's, its virtual time runs nine times slower, and it is eligible again almost at
+    once.  It uses the same few percent of a core as before: a weight only matters while the
+    task wants the CPU.  A value below the current one needs CAP_SYS_NICE (or root, or an
+    ``RLIMIT_NICE`` such as systemd's ``LimitNICE=``); refused, the process warns and keeps
+    its nice value.  Threads started later inherit it from the thread that starts them.
+    """
+    for tid in _threads():
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)  # per thread on Linux
+        except ProcessLookupError:  # the thread ended meanwhile
+            continue
+        except OSError as exc:
+            log.warning("cannot run the controller at nice %d (%s); it stays at nice %d, and beside busy "
+                        "processes a tick may wait for the scheduler's next tick (grant CAP_SYS_NICE, set "
+                        "LimitNICE=, or run as root)", nice, exc.strerror or exc,
+                        os.getpriority(os.PRIO_PROCESS, 0))
+            return False  # refused for the first thread, so for all: the privilege is the process's
+    log.info("the controller runs at nice %d", nice)
+    return True
+
+
 def lower_priority(nice: int) -> int:
     """Raise the nice value of every thread of this process to ``nice`` (never lower it).
 
@@ -298,6 +329,7 @@ def tune_process(cycle_config) -> dict:
     * ``cycle.lock_memory``: mlockall; ``cycle.slice_us``: a short fair-scheduler slice;
       ``cycle.cpu_wakeup_latency_us``: hold the CPUs' wake-up latency (PM QoS);
       ``cycle.realtime_priority``: SCHED_FIFO at that priority.
+    * ``cycle.nice``: under ordinary scheduling, that nice value (:func:`raise_priority`).
     * ``cycle.cpu``: pin to that CPU; ``"auto"`` (:func:`controller_cpu`) only under ordinary
       scheduling, where it keeps the analysis workers off the controller's CPU.
     * the linear algebra library runs on one thread (:func:`limit_blas_threads`).
@@ -320,6 +352,12 @@ def tune_process(cycle_config) -> dict:
     priority = getattr(cycle_config, "realtime_priority", 0)
     if priority and use_realtime_scheduling(priority):  # after the slice: sched_setattr sets SCHED_OTHER
         achieved["realtime_priority"] = priority
+    nice = getattr(cycle_config, "nice", None)
+    # Under SCHED_FIFO a nice value does nothing; refused real time, it is the fallback.
+    if nice is not None and not achieved["realtime_priority"] and raise_priority(nice):
+        achieved["nice"] = nice
+    else:
+        achieved["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
     setting = getattr(cycle_config, "cpu", None)
     # Under SCHED_FIFO the controller preempts any ordinary process the moment its timer fires,
     # so no CPU needs to be kept for it, and unpinned the kernel can run it on whichever CPU is

@@ -122,3 +122,23 @@ def test_steal_is_a_part_of_the_machines_cpu_time_and_never_goes_back():
     second = cycle.machine_steal()
     assert 0 <= first[0] <= first[1] and 0 <= second[0] <= second[1]
     assert second[0] >= first[0] and second[1] >= first[1]
+
+
+def test_the_plan_compares_the_controllers_weight_unless_told_not_to():
+    plan = cycle.build_plan(["baseline", "a", "c", "d"], cycle.parse_args([]))
+    rows = {name: (load, config) for name, load, config in plan}
+    # The defaults run a, c and d without real time at nice -10; the comparison at nice 0.
+    assert rows["a-controller-nice-0"] == ("a", {"cycle": {"nice": 0}})
+    assert rows["c-controller-nice-0"] == ("c", {"cycle": {"nice": 0}})
+    assert rows["d-ordinary-controller-nice-0"] == ("d", {"cycle": {"nice": 0}})
+    assert rows["d-ordinary"] == ("d", None) and rows["a"] == ("a", None)
+    quiet = cycle.build_plan(["a"], cycle.parse_args(["--no-compare-controller-nice"]))
+    assert [name for name, _, _ in quiet] == ["a"]
+    only_b = cycle.build_plan(["b"], cycle.parse_args([]))
+    assert not any("controller-nice" in name for name, _, _ in only_b)  # b has no such row
+
+
+def test_a_repeat_of_zero_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        cycle.parse_args(["--repeat", "0"])
+    assert "--repeat must be at least 1" in capsys.readouterr().err

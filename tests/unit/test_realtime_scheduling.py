@@ -273,3 +273,84 @@ print(auto["realtime_priority"], auto["cpu"], named["cpu"], sorted(os.sched_geta
     else:  # refused: ordinary scheduling, so auto pins as always
         assert auto_cpu == str(max(os.sched_getaffinity(0)))
     assert named_cpu == str(first) and pinned == "True"
+
+
+def test_the_controller_nice_config_bounds():
+    base = {"site": {"latitude_deg": 43.8, "longitude_deg": 125.3}}
+    assert ServiceConfig.model_validate(base).cycle.nice == -10
+    assert ServiceConfig.model_validate({**base, "cycle": {"nice": None}}).cycle.nice is None
+    assert ServiceConfig.model_validate({**base, "cycle": {"nice": 0}}).cycle.nice == 0
+    for bad, words in ((-21, "greater than or equal to -20"), (20, "less than or equal to 19"),
+                       ("high", "valid integer")):
+        with pytest.raises(ValueError, match=words):
+            ServiceConfig.model_validate({**base, "cycle": {"nice": bad}})
+
+
+_NICE_CHILD = """
+import logging, os, sys, threading
+logging.basicConfig(stream=sys.stdout, level=logging.WARNING, format="%(message)s")
+from service.control.scheduling import raise_priority
+started = threading.Event(); done = threading.Event()
+worker = threading.Thread(target=lambda: (started.set(), done.wait(10))); worker.start(); started.wait(10)
+if DROP and os.geteuid() == 0:
+    os.setuid(65534)  # nobody: no CAP_SYS_NICE, no RLIMIT_NICE
+base = os.getpriority(os.PRIO_PROCESS, 0)
+ok = raise_priority(-10)
+nices = sorted({os.getpriority(os.PRIO_PROCESS, int(t)) for t in os.listdir('/proc/self/task')})
+later = []
+t = threading.Thread(target=lambda: later.append(os.getpriority(os.PRIO_PROCESS, 0))); t.start(); t.join()
+done.set(); worker.join()
+print(ok, base, nices, later)
+"""
+
+
+def test_the_controllers_nice_value_reaches_every_thread_or_is_refused_with_a_warning():
+    out = run_in_child(_NICE_CHILD.replace("DROP", "False")).splitlines()
+    ok, base, nices = out[-1].split(" ", 2)
+    if ok == "True":  # root or CAP_SYS_NICE: both threads, and a thread started later inherits it
+        assert nices == "[-10] [-10]"
+    else:
+        assert nices == f"[{base}] [{base}]"
+        assert "cannot run the controller at nice -10" in out[0]
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="dropping the privilege needs root to start with")
+def test_without_the_privilege_the_nice_value_is_kept_and_the_controller_says_why():
+    out = run_in_child(_NICE_CHILD.replace("DROP", "True")).splitlines()
+    ok, base, nices = out[-1].split(" ", 2)
+    assert ok == "False"
+    assert nices == f"[{base}] [{base}]"  # unchanged on every thread
+    assert "cannot run the controller at nice -10" in out[0] and "CAP_SYS_NICE" in out[0]
+
+
+def test_tune_process_keeps_the_short_slice_and_sets_the_nice_value_only_without_real_time():
+    code = """
+import os
+from service.control.scheduling import tune_process
+from service.config import CycleConfig
+base = os.getpriority(os.PRIO_PROCESS, 0)
+ordinary = tune_process(CycleConfig(lock_memory=False, cpu=None))
+slices = set()
+for t in os.listdir('/proc/self/task'):
+    for line in open(f'/proc/self/task/{t}/sched'):
+        if line.startswith('se.slice'):
+            slices.add(int(line.split(':')[1]))
+print(base, ordinary["nice"], os.getpriority(os.PRIO_PROCESS, 0), ordinary["slice_us"], sorted(slices))
+"""
+    base, reported, actual, slice_us, slices = run_in_child(code).split(" ", 4)
+    assert reported == actual  # what the status reports is what the kernel has
+    assert reported in ("-10", base)  # granted, or refused and unchanged
+    if slices != "[]":  # the kernel shows its slice: the nice value did not undo it
+        assert slice_us == "100.0" and slices == "[100000]"
+    code = """
+import os
+from service.control.scheduling import tune_process
+from service.config import CycleConfig
+base = os.getpriority(os.PRIO_PROCESS, 0)
+rt = tune_process(CycleConfig(lock_memory=False, slice_us=None, realtime_priority=5, cpu=None))
+print(rt["realtime_priority"], rt["nice"], base, os.getpriority(os.PRIO_PROCESS, 0))
+"""
+    priority, reported, base, actual = run_in_child(code).split()
+    assert reported == actual
+    if priority == "5":  # under SCHED_FIFO a nice value does nothing, so none is asked for
+        assert actual == base
