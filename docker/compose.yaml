@@ -26,6 +26,8 @@ services:
       - xymount-data:/var/lib/xymount
     ports:
       - "127.0.0.1:8000:8000"
+    ulimits:
+      nice: 30  # lets the controller (not root here) take cycle.nice -10: docs/service.md, "Scheduling"
     depends_on:
       - simulator
     restart: unless-stopped

@@ -195,8 +195,9 @@ class CycleConfig(_Strict):
         default=-10, ge=-20, le=19,
         description="under ordinary scheduling, run the controller process at this nice value: at -10 a woken "
                     "cycle preempts a busy process on its CPU at once instead of at the scheduler's next tick "
-                    "(up to 4 ms later); it takes no more CPU time than before (needs root, CAP_SYS_NICE or "
-                    "LimitNICE=; refused, the controller warns and keeps its nice value; none: leave it).  "
+                    "(up to 4 ms later); it takes no more CPU time than before (needs root, CAP_SYS_NICE or a "
+                    "nice limit such as 'ulimit -e 30'; refused, the controller warns and keeps its nice "
+                    "value; none: leave it).  "
                     "Under real-time scheduling it does nothing")
     slice_us: float | None = Field(
         default=100.0, ge=100.0, le=100000.0,

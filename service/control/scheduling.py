@@ -259,9 +259,9 @@ def raise_priority(nice: int) -> bool:
     is noticed only at the tick.  At nice -10 the controller's weight is nine times a nice-0
     process's, its virtual time runs nine times slower, and it is eligible again almost at
     once.  It uses the same few percent of a core as before: a weight only matters while the
-    task wants the CPU.  A value below the current one needs CAP_SYS_NICE (or root, or an
-    ``RLIMIT_NICE`` such as systemd's ``LimitNICE=``); refused, the process warns and keeps
-    its nice value.  Threads started later inherit it from the thread that starts them.
+    task wants the CPU.  A value below the current one needs CAP_SYS_NICE, root, or a nice
+    limit that allows it (``RLIMIT_NICE`` of 20 - nice: ``ulimit -e 30`` for -10, or ``nice -10``
+    in limits.conf); refused, the process warns and keeps its nice value.  Threads started later inherit it from the thread that starts them.
     """
     for tid in _threads():
         try:
@@ -270,8 +270,8 @@ def raise_priority(nice: int) -> bool:
             continue
         except OSError as exc:
             log.warning("cannot run the controller at nice %d (%s); it stays at nice %d, and beside busy "
-                        "processes a tick may wait for the scheduler's next tick (grant CAP_SYS_NICE, set "
-                        "LimitNICE=, or run as root)", nice, exc.strerror or exc,
+                        "processes a tick may wait for the scheduler's next tick (grant CAP_SYS_NICE, raise the "
+                        "nice limit, e.g. 'ulimit -e 30' for -10, or run as root)", nice, exc.strerror or exc,
                         os.getpriority(os.PRIO_PROCESS, 0))
             return False  # refused for the first thread, so for all: the privilege is the process's
     log.info("the controller runs at nice %d", nice)

@@ -292,8 +292,14 @@ logging.basicConfig(stream=sys.stdout, level=logging.WARNING, format="%(message)
 from service.control.scheduling import raise_priority
 started = threading.Event(); done = threading.Event()
 worker = threading.Thread(target=lambda: (started.set(), done.wait(10))); worker.start(); started.wait(10)
-if DROP and os.geteuid() == 0:
-    os.setuid(65534)  # nobody: no CAP_SYS_NICE, no RLIMIT_NICE
+if __DROP__ and os.geteuid() == 0:
+    import resource
+    try:
+        resource.setrlimit(resource.RLIMIT_NICE, (__LIMIT__, __LIMIT__))  # what 'ulimit -e' or a container's ulimit sets
+    except ValueError:  # this root may not raise the hard limit (no CAP_SYS_RESOURCE)
+        print("cannot-set-limit")
+        sys.exit(0)
+    os.setuid(65534)  # nobody: no CAP_SYS_NICE
 base = os.getpriority(os.PRIO_PROCESS, 0)
 ok = raise_priority(-10)
 nices = sorted({os.getpriority(os.PRIO_PROCESS, int(t)) for t in os.listdir('/proc/self/task')})
@@ -305,7 +311,7 @@ print(ok, base, nices, later)
 
 
 def test_the_controllers_nice_value_reaches_every_thread_or_is_refused_with_a_warning():
-    out = run_in_child(_NICE_CHILD.replace("DROP", "False")).splitlines()
+    out = run_in_child(_NICE_CHILD.replace("__DROP__", "False").replace("__LIMIT__", "0")).splitlines()
     ok, base, nices = out[-1].split(" ", 2)
     if ok == "True":  # root or CAP_SYS_NICE: both threads, and a thread started later inherits it
         assert nices == "[-10] [-10]"
@@ -316,11 +322,19 @@ def test_the_controllers_nice_value_reaches_every_thread_or_is_refused_with_a_wa
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="dropping the privilege needs root to start with")
 def test_without_the_privilege_the_nice_value_is_kept_and_the_controller_says_why():
-    out = run_in_child(_NICE_CHILD.replace("DROP", "True")).splitlines()
+    out = run_in_child(_NICE_CHILD.replace("__DROP__", "True").replace("__LIMIT__", "0")).splitlines()
     ok, base, nices = out[-1].split(" ", 2)
     assert ok == "False"
     assert nices == f"[{base}] [{base}]"  # unchanged on every thread
     assert "cannot run the controller at nice -10" in out[0] and "CAP_SYS_NICE" in out[0]
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="dropping the privilege needs root to start with")
+def test_a_nice_limit_of_30_lets_an_ordinary_user_run_the_controller_at_minus_10():
+    out = run_in_child(_NICE_CHILD.replace("__DROP__", "True").replace("__LIMIT__", "30")).splitlines()
+    if out == ["cannot-set-limit"]:
+        pytest.skip("root here may not raise the nice limit (no CAP_SYS_RESOURCE)")
+    assert out[-1].split(" ", 2)[::2] == ["True", "[-10] [-10]"], out
 
 
 def test_tune_process_keeps_the_short_slice_and_sets_the_nice_value_only_without_real_time():
