@@ -130,6 +130,12 @@ def test_serve_simulator_runs_a_device_of_the_configured_mount_kind(tmp_path):
     assert code == 0, err
 
 
+def _may_lower_nice_to(nice: int) -> bool:
+    """Whether a process of this user may set itself to ``nice`` (root, CAP_SYS_NICE, a nice limit)."""
+    code = f"import os; os.setpriority(os.PRIO_PROCESS, 0, {nice})"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
 def _thread_nices(pid: int) -> set[int]:
     found = set()
     for tid in os.listdir(f"/proc/{pid}/task"):
@@ -151,8 +157,9 @@ def _ignores_sigttou(pid: int) -> bool:
 
 def test_serve_keeps_its_children_in_its_session_and_steps_back_for_the_cycle(tmp_path):
     """The controller and the drive: their own process groups (Ctrl-C reaches serve alone, which
-    stops them in order), serve's session (the same scheduler group), the ordinary nice value, and
-    never stopped for writing to the terminal; the API process at api.nice."""
+    stops them in order), serve's session (the same scheduler group), the drive at the ordinary
+    nice value and the controller at cycle.nice, both never stopped for writing to the terminal;
+    the API process at api.nice."""
     import json
 
     config = tmp_path / "nice.json"
@@ -179,8 +186,11 @@ def test_serve_keeps_its_children_in_its_session_and_steps_back_for_the_cycle(tm
         for child in children:
             assert os.getsid(child) == os.getsid(proc.pid)
             assert os.getpgid(child) == child != os.getpgid(proc.pid)
-            assert _thread_nices(child) == {base}
             assert _ignores_sigttou(child)
+        # The drive keeps the ordinary nice value; the controller takes cycle.nice (-10) where
+        # this user may lower a nice value, and keeps the ordinary one where it may not.
+        assert _thread_nices(simulator) == {base}
+        assert _thread_nices(controller) == ({-10} if _may_lower_nice_to(-10) else {base})
         assert _thread_nices(proc.pid) == {max(base, 5)}
         # Ctrl-C from the terminal: SIGINT to serve's process group only.
         os.killpg(proc.pid, signal.SIGINT)
