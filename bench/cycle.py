@@ -379,13 +379,11 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
             out[f"{name}_cpu_us_per_cycle"] = 1e6 * (spent - cpu_before[name]) / out["cycles"]
     if steal_before and steal_after and steal_after[1] > steal_before[1]:
         out["steal_share"] = (steal_after[0] - steal_before[0]) / (steal_after[1] - steal_before[1])
+    process = (status.get("controller") or {}).get("process", {})  # what the controller's tuning achieved
     out |= {"scenario": kind, "busy_loops": busy, "state_at_end": status["state"], "fault_seen": faulted,
             "fault_reason": status["fault"], "load_average_1min": max(load_before, load_average()),
-            "realtime_priority": (status.get("controller") or {}).get("process", {}).get("realtime_priority"),
-            "slice_us": (status.get("controller") or {}).get("process", {}).get("slice_us"),
-            "nice": (status.get("controller") or {}).get("process", {}).get("nice"),
-            "spin_us": (status.get("controller") or {}).get("process", {}).get("spin_us"),
-            "cpu_wakeup_latency_us": (status.get("controller") or {}).get("process", {}).get("cpu_wakeup_latency_us"),
+            **{key: process.get(key) for key in ("realtime_priority", "slice_us", "nice", "spin_us",
+                                                 "cpu_wakeup_latency_us")},
             "one_transaction": status["link"].get("one_transaction")}
     flooders = [r for r in results if "rps" in r]
     if flooders:

@@ -5,10 +5,10 @@ starts), after every module the cycle needs has been imported and before the cyc
 API process is not tuned: it stays an ordinary process, so that nothing it does (a fit, a burst
 of HTTP requests) can take the CPU from the cycle.
 
-Each step that needs a privilege (SCHED_FIFO and a negative nice value need root or CAP_SYS_NICE, ``mlockall`` needs
-CAP_IPC_LOCK or a large enough ``ulimit -l``) is tried, and when refused the process logs a
-warning and carries on with ordinary scheduling: a controller that refuses to start is worse
-than one that runs with more jitter.  :func:`tune_process` returns what it achieved, which the
+Each step that needs a privilege (SCHED_FIFO and a negative nice value need root or
+CAP_SYS_NICE, ``mlockall`` needs CAP_IPC_LOCK or a large enough ``ulimit -l``) is tried, and
+when refused the process logs a warning and carries on with ordinary scheduling: a controller
+that refuses to start is worse than one that runs with more jitter.  :func:`tune_process` returns what it achieved, which the
 controller reports in its status (``process`` section).
 """
 
@@ -261,7 +261,8 @@ def raise_priority(nice: int) -> bool:
     once.  It uses the same few percent of a core as before: a weight only matters while the
     task wants the CPU.  A value below the current one needs CAP_SYS_NICE, root, or a nice
     limit that allows it (``RLIMIT_NICE`` of 20 - nice: ``ulimit -e 30`` for -10, or ``nice -10``
-    in limits.conf); refused, the process warns and keeps its nice value.  Threads started later inherit it from the thread that starts them.
+    in limits.conf); refused, the process warns and keeps its nice value.  Threads started
+    later inherit it from the thread that starts them.
     """
     for tid in _threads():
         try:
@@ -354,10 +355,9 @@ def tune_process(cycle_config) -> dict:
         achieved["realtime_priority"] = priority
     nice = getattr(cycle_config, "nice", None)
     # Under SCHED_FIFO a nice value does nothing; refused real time, it is the fallback.
-    if nice is not None and not achieved["realtime_priority"] and raise_priority(nice):
-        achieved["nice"] = nice
-    else:
-        achieved["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
+    if nice is not None and not achieved["realtime_priority"]:
+        raise_priority(nice)
+    achieved["nice"] = os.getpriority(os.PRIO_PROCESS, 0)  # what the kernel has, granted or not
     setting = getattr(cycle_config, "cpu", None)
     # Under SCHED_FIFO the controller preempts any ordinary process the moment its timer fires,
     # so no CPU needs to be kept for it, and unpinned the kernel can run it on whichever CPU is
