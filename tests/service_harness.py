@@ -101,9 +101,19 @@ class ServedApp:
         self._sock.close()
 
 
-def device_epoch_unix_s(simulator: SimulatorProcess) -> float:
-    """The UTC of the device clock's zero: now (a test may replace this to fix the sky)."""
-    return simulator.utc_epoch_unix_s()
+#: A fixed sky for the tests whose outcome depends on which stars are up: the service starts at
+#: this UTC, a winter night at SITE (22:20 local time).  Today's sky changes the chosen stars by
+#: the hour, and with them every fit: a verdict that is right on 99 skies of 100 (its false-alarm
+#: rate is 1 %) fails a test at the time of day of the hundredth.
+FIXED_SKY_UTC_UNIX_S = 1_768_485_600.0  # 2026-01-15T14:00:00Z
+
+
+def device_epoch_unix_s(simulator: SimulatorProcess, sky_utc_unix_s: float | None = None) -> float:
+    """The UTC of the device clock's zero: now, or such that the device clock reads
+    ``sky_utc_unix_s`` at this moment (the service then sees that sky, whatever today's is)."""
+    if sky_utc_unix_s is None:
+        return simulator.utc_epoch_unix_s()
+    return float(sky_utc_unix_s) - simulator.device.clock.now_s()
 
 
 class ThreadController:
@@ -259,9 +269,11 @@ class RunningService:
     (tests/sim_process.py), the controller, and the API (``xymount serve``), on loopback."""
 
     def __init__(self, data_dir, *, sim_config=None, speed: float = 1.0, protocols: bool = False,
-                 **sections) -> None:
+                 sky_utc_unix_s: float | None = None, **sections) -> None:
         """``protocols=True`` also serves ASCOM Alpaca (with discovery) and INDI, on free ports
-        (``alpaca_address``, ``protocols.discovery_port``, ``protocols.indi_port``)."""
+        (``alpaca_address``, ``protocols.discovery_port``, ``protocols.indi_port``).
+        ``sky_utc_unix_s``: the UTC the service starts at (e.g. ``FIXED_SKY_UTC_UNIX_S``); None
+        for now, today's sky."""
         if protocols:
             sections.setdefault("alpaca", {"port": 0, "discovery_port": 0})
             sections.setdefault("indi", {"port": 0})
@@ -281,7 +293,8 @@ class RunningService:
         self.controller = StatusView(self)
         try:
             self.controller_process = ControllerProcess(
-                self.config, self.socket_path, device_clock=True, epoch_unix_s=device_epoch_unix_s(self.simulator),
+                self.config, self.socket_path, device_clock=True,
+                epoch_unix_s=device_epoch_unix_s(self.simulator, sky_utc_unix_s),
                 speed=speed, log_level="warning", echo=False).start()
             self.start_api()
         except BaseException:

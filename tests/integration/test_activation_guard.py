@@ -16,7 +16,7 @@ import pytest
 
 from simulator import physics
 from simulator.config import CameraConfig, SimulatorConfig
-from tests.service_harness import TOKEN, RunningService
+from tests.service_harness import FIXED_SKY_UTC_UNIX_S, TOKEN, RunningService
 
 pytestmark = pytest.mark.slow
 
@@ -31,7 +31,10 @@ def calibrate(*args, timeout_s: float = 300.0):
 def svc(tmp_path_factory):
     cfg = SimulatorConfig(errors=physics.PAPER_SIZE_ERRORS.with_(tube_flexure=20.0),
                           camera=CameraConfig(noise_arcsec=0.7), seed=5)
-    with RunningService(tmp_path_factory.mktemp("guard"), sim_config=cfg, speed=60.0) as service:
+    # A fixed sky: on today's the chosen stars change by the hour, and on one sky in a hundred the
+    # verdict of a complete model is a false alarm (at 2026-12-16T21:46Z it was, p = 0.003).
+    with RunningService(tmp_path_factory.mktemp("guard"), sim_config=cfg, speed=60.0,
+                        sky_utc_unix_s=FIXED_SKY_UTC_UNIX_S) as service:
         yield service
 
 

@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from simulator.config import CameraConfig, SimulatorConfig
-from tests.service_harness import TOKEN, RunningService
+from tests.service_harness import FIXED_SKY_UTC_UNIX_S, TOKEN, RunningService
 
 pytestmark = pytest.mark.slow
 
@@ -28,7 +28,8 @@ def calibrate(*args, token: str | None = TOKEN, timeout_s: float = 120.0):
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
     cfg = SimulatorConfig(camera=CameraConfig(noise_arcsec=0.5), seed=9)
-    with RunningService(tmp_path_factory.mktemp("cli"), sim_config=cfg, speed=60.0) as service:
+    with RunningService(tmp_path_factory.mktemp("cli"), sim_config=cfg, speed=60.0,
+                        sky_utc_unix_s=FIXED_SKY_UTC_UNIX_S) as service:
         yield service
 
 

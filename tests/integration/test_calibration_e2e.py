@@ -28,8 +28,7 @@ from service.calibration.catalog import find_star
 from service.control.targets import Sidereal
 from simulator.config import CameraConfig, SimulatorConfig
 from simulator.physics import PAPER_SIZE_ERRORS
-from tests import service_harness as harness
-from tests.service_harness import RunningService
+from tests.service_harness import FIXED_SKY_UTC_UNIX_S, RunningService
 
 pytestmark = pytest.mark.slow
 
@@ -50,22 +49,11 @@ def sim_config() -> SimulatorConfig:
                            camera=CameraConfig(noise_arcsec=NOISE_ARCSEC), seed=2011)
 
 
-#: The sky of the test: the simulated clock's zero is this UTC (a winter night at the site,
-#: 22:20 local time), so the same stars are chosen whenever the test runs.
-SKY_EPOCH_UNIX_S = 1_768_485_600.0  # 2026-01-15T14:00:00Z
-
-
-def fixed_sky_epoch(simulator):
-    """Target time = SKY_EPOCH + the device clock (not today's sky)."""
-    return SKY_EPOCH_UNIX_S - simulator.call(simulator.device.clock.now_s)
-
-
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(harness, "device_epoch_unix_s", fixed_sky_epoch)
-        service = RunningService(tmp_path_factory.mktemp("calibration"), sim_config=sim_config(), speed=SPEED)
-    with service:
+    # The same stars whenever the test runs (the harness's fixed sky, not today's).
+    with RunningService(tmp_path_factory.mktemp("calibration"), sim_config=sim_config(), speed=SPEED,
+                        sky_utc_unix_s=FIXED_SKY_UTC_UNIX_S) as service:
         yield service
 
 

@@ -15,7 +15,7 @@ import pytest
 
 from simulator import physics
 from simulator.config import CameraConfig, SimulatorConfig
-from tests.service_harness import RunningService
+from tests.service_harness import FIXED_SKY_UTC_UNIX_S, RunningService
 
 pytestmark = pytest.mark.slow
 
@@ -28,7 +28,8 @@ def noiseless() -> SimulatorConfig:
 
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
-    with RunningService(tmp_path_factory.mktemp("runs"), sim_config=noiseless(), speed=SPEED) as service:
+    with RunningService(tmp_path_factory.mktemp("runs"), sim_config=noiseless(), speed=SPEED,
+                        sky_utc_unix_s=FIXED_SKY_UTC_UNIX_S) as service:
         yield service
 
 
@@ -184,7 +185,7 @@ def _star_index(run: dict, seq: int) -> int:
 def slow_clock_svc(tmp_path):
     # 10x, not 60x: between two position commands the star moves speed x 10 ms x 15"/s of sky,
     # and an exposure taken a millisecond off the middle of the hold sees part of that.
-    with RunningService(tmp_path, sim_config=noiseless(), speed=10.0) as service:
+    with RunningService(tmp_path, sim_config=noiseless(), speed=10.0, sky_utc_unix_s=FIXED_SKY_UTC_UNIX_S) as service:
         yield service
 
 
@@ -249,12 +250,14 @@ def test_manual_run_operator_confirms_external_camera_offsets_or_skips(slow_cloc
 
 # --- restart and resume ---------------------------------------------------------------------------
 def test_a_run_survives_a_restart_and_resumes(tmp_path):
-    with RunningService(tmp_path, sim_config=noiseless(), speed=SPEED) as first:
+    with RunningService(tmp_path, sim_config=noiseless(), speed=SPEED, sky_utc_unix_s=FIXED_SKY_UTC_UNIX_S) as first:
         run_id = first.post("/calibration/runs", {"n_stars": 10, "settle_s": 0.5}).json()["id"]
         before = poll_run(first, run_id, lambda r: r["progress"]["observed"] >= 3 or finished(r), "three stars")
         assert before["state"] == "running"
     # The service stopped mid-run: the database still says running, with the stars done so far.
-    with RunningService(tmp_path, sim_config=noiseless(), speed=SPEED) as second:
+    # Ten minutes later, as after a restart.
+    with RunningService(tmp_path, sim_config=noiseless(), speed=SPEED,
+                        sky_utc_unix_s=FIXED_SKY_UTC_UNIX_S + 600.0) as second:
         run = second.get(f"/calibration/runs/{run_id}").json()
         assert run["state"] in ("running", "done")
         assert run["progress"]["observed"] >= before["progress"]["observed"]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 
 from tests.browser import SERVICE_SECTIONS, PageWatch, launched_browser
-from tests.service_harness import TOKEN, RunningService
+from tests.service_harness import FIXED_SKY_UTC_UNIX_S, TOKEN, RunningService
 
 pytestmark = pytest.mark.slow
 
@@ -21,7 +21,8 @@ N_STARS = 12  # more points than the 10 terms of basic
 
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
-    with RunningService(tmp_path_factory.mktemp("web-calibration"), speed=SPEED, **SERVICE_SECTIONS) as service:
+    with RunningService(tmp_path_factory.mktemp("web-calibration"), speed=SPEED, sky_utc_unix_s=FIXED_SKY_UTC_UNIX_S,
+                        **SERVICE_SECTIONS) as service:
         yield service
 
 
