@@ -49,6 +49,17 @@ Each run also reports the CPU time per cycle of the controller, the simulated dr
 core each needs at 100 Hz, and so the headroom for a faster cycle.  On a virtual machine it also
 reports the host's steal (``/proc/stat``): the share of the window in which the host ran
 something else while a virtual CPU had work, which no setting inside the machine can win back.
+
+A virtual machine's host can also stop the whole machine for 8-25 ms, and the guest does not
+count that as steal.  So each run has a stall witness (``bench/stall_witness.py``) on every
+CPU but the controller's: a process that wakes every millisecond (under SCHED_FIFO where it may,
+below a real-time controller) and notes every gap of more than 2 ms between its wake-ups.  Each
+cycle later than 500 us, or after missed ticks, comes from ``GET /api/v1/late-cycles`` with the
+time it was due; one during which every witness was in a gap waited for the machine, not for
+its CPU.  A run reports how many of its late cycles and missed ticks came in such stalls, how
+much of the window the witnesses were in gaps (about the share of late cycles that chance alone
+would put there), and whether it met the targets apart from the stalls.  ``--no-witness`` runs
+without them.
 ``--repeat N`` measures every scenario N times, each round on serves started afresh (with the
 controller at nice 0 one serve's runs could all be late and the next serve's all on time), and summarises each: all its p99
 values, their median and in how many runs the targets were met (0 missed ticks, 0 link errors,
@@ -296,6 +307,76 @@ def window(before: dict, after: dict) -> dict:
     return out
 
 
+# --- the machine's stalls ----------------------------------------------------------------------
+#: A late cycle is put down to a stall of the whole machine when every witness had a gap from at
+#: most this long after the cycle (or its first missed tick) was due to at least this long before
+#: it started: the witnesses wake every millisecond, so their gaps begin up to one period early
+#: and end up to one period (and their own wake-up) late.
+STALL_SLACK_S = 1.5e-3
+
+
+def witness_cpus(process: dict) -> list[int]:
+    """The CPUs to watch from: every CPU but the controller's where it has one of its own; every
+    CPU under real time (a real-time controller takes its CPU from a witness, not the other way
+    round); none for an ordinary controller on no fixed CPU (a witness would compete with it)."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if process.get("cpu") is not None:
+        return [c for c in cpus if c != process["cpu"]]
+    return cpus if process.get("realtime_priority") else []
+
+
+def start_witnesses(cpus: list[int]) -> list[subprocess.Popen]:
+    """A witness on each of ``cpus``, each watching when this returns."""
+    witnesses = [subprocess.Popen([sys.executable, str(REPO / "bench" / "stall_witness.py"), "--cpu", str(cpu)],
+                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for cpu in cpus]
+    for w in witnesses:
+        if w.stdout.readline().strip() != "ready":
+            for other in witnesses:
+                other.kill()
+                other.wait()
+            raise RuntimeError("a stall witness did not start (bench/stall_witness.py)")
+    return witnesses
+
+
+def stop_witnesses(witnesses: list[subprocess.Popen]) -> list[dict]:
+    reports = []
+    for w in witnesses:
+        out, _ = w.communicate("stop\n", timeout=30)
+        reports.append(json.loads(out.strip().splitlines()[-1]))
+    return reports
+
+
+def in_stall(cycle: dict, reports: list[dict], period_s: float) -> bool:
+    """Did every witness have a gap while this late cycle waited (see STALL_SLACK_S)?"""
+    first_due = cycle["due_monotonic_s"] - cycle["missed_ticks"] * period_s
+    started = cycle["due_monotonic_s"] + 1e-6 * cycle["lateness_us"]
+    return bool(reports) and all(
+        any(start <= first_due + STALL_SLACK_S and end >= started - STALL_SLACK_S for start, end in r["gaps"])
+        for r in reports)
+
+
+def stall_attribution(late: list[dict], reports: list[dict], window_s: float, cycles: float,
+                      period_s: float = 0.01) -> dict:
+    """The late cycles of a run beside the witnesses' gaps: how many came in stalls of the whole
+    machine, and the run's numbers without them."""
+    stalled = [c for c in late if in_stall(c, reports, period_s)]
+    later = [c for c in late if c["lateness_us"] > 500.0]
+    later_stalled = [c for c in later if c in stalled]
+    gap_s = [sum(end - start for start, end in r["gaps"]) for r in reports]
+    out = {"witness_cpus": [r["cpu"] for r in reports], "witness_scheduling": sorted({r["scheduling"] for r in reports}),
+           "witness_gaps": sum(len(r["gaps"]) for r in reports),
+           # the share of the window some witness was in a gap: chance alone puts about this share
+           # of late cycles (at most) in "stalls"
+           "witness_gap_share": max(gap_s) / window_s if gap_s and window_s > 0 else None,
+           "longest_witness_gap_ms": max((1e3 * (e - s) for r in reports for s, e in r["gaps"]), default=0.0),
+           "late_cycles_listed": len(late), "later_than_500_us": len(later),
+           "later_than_500_us_in_stalls": len(later_stalled),
+           "missed_ticks_in_stalls": sum(c["missed_ticks"] for c in stalled)}
+    if cycles:
+        out["share_later_than_500_us_apart_from_stalls"] = (len(later) - len(later_stalled)) / cycles
+    return out
+
+
 def fit_csv(path: Path, n: int = 20000) -> Path:
     from service.pointing.observations import write_csv
     from simulator.config import SimulatorConfig
@@ -343,14 +424,19 @@ def start_helpers(kind: str, serve: Serve, duration_s: float, files: dict) -> li
     return procs
 
 
-def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool = False) -> dict:
+def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool = False,
+            witness: bool = True) -> dict:
     import httpx
 
     with httpx.Client(base_url=serve.url, timeout=30) as root:
+        process = (root.get("/api/v1/status").json().get("controller") or {}).get("process", {})
+        witnesses = start_witnesses(witness_cpus(process)) if witness else []
         helpers = start_helpers(kind, serve, duration_s, files)
         busy_loops = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(2)] if busy else []
+        reports = []
         try:
             time.sleep(1.0 if busy else 0.0)  # the busy loops at full speed first
+            start_mono = time.monotonic()
             before = scrape(root)
             cpu_before, steal_before = cpu_times(serve), machine_steal()
             for p in helpers:
@@ -364,14 +450,22 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
                 state = root.get("/api/v1/status").json()["state"]
                 faulted = faulted or state == "FAULT"
             after = scrape(root)
+            end_mono = time.monotonic()
             cpu_after, steal_after = cpu_times(serve), machine_steal()
             status = root.get("/api/v1/status").json()
+            late = [c for c in root.get("/api/v1/late-cycles", params={"since_monotonic_s": start_mono}).json()["cycles"]
+                    if c["due_monotonic_s"] <= end_mono]
             results = [json.loads(p.communicate(timeout=600)[0].strip().splitlines()[-1]) for p in helpers]
         finally:
             for p in busy_loops:
                 p.kill()
                 p.wait()
+            if witnesses:
+                reports = stop_witnesses(witnesses)
     out = window(before, after)
+    if witnesses:
+        out |= stall_attribution(late, reports, end_mono - start_mono, out.get("cycles", 0.0),
+                                 1.0 / status["cycle"]["rate_hz"])
     if out.get("cycles"):
         # CPU time per cycle, the processes' own accounting (it includes the kernel's work on
         # their behalf: a socket write that wakes the other end is most of a cycle's cost here).
@@ -421,6 +515,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--no-compare-controller-nice", dest="compare_controller_nice", action="store_false",
                         help="skip a-, c- and d-ordinary-controller-nice-0: those scenarios again with the "
                              "controller at nice 0 (cycle.nice) instead of the default -10")
+    parser.add_argument("--no-witness", dest="witness", action="store_false",
+                        help="run without the stall witnesses (bench/stall_witness.py), which tell a late "
+                             "cycle that waited for the machine from one that waited for its CPU")
     parser.add_argument("--repeat", type=int, default=1,
                         help="measure every scenario this many times, each round on serves started afresh "
                              "(default 1): one 18 s window under load varies from the next about as much as "
@@ -460,11 +557,13 @@ def main(argv=None) -> int:
                         time.sleep(2.0)  # warm-up
                     restart_tracking_after_fault(serve)  # each measurement starts tracking
                     result = measure(serve, "none" if load in ("baseline", "d") else load, args.duration, files,
-                                     busy=load == "d")
+                                     busy=load == "d", witness=args.witness)
                     result["scenario"] = kind
                     result["repeat"] = repeat
                     result["configuration"] = overrides or {}
                     result["met_targets"] = met_targets(result)
+                    if "later_than_500_us_in_stalls" in result:
+                        result["met_targets_apart_from_stalls"] = met_targets(result, apart_from_stalls=True)
                     runs.append(result)
                     if not args.json:
                         print(describe(kind, result), flush=True)
@@ -483,7 +582,9 @@ def main(argv=None) -> int:
     else:
         for kind, line in report.get("summary", {}).items():
             print(f"{kind:10s} over {line['runs']} runs: lateness p99 {line['lateness_p99_us']} us "
-                  f"(median {line['median_p99_us']}), targets met in {line['met']} of {line['runs']}")
+                  f"(median {line['median_p99_us']}), targets met in {line['met']} of {line['runs']}"
+                  + (f", apart from stalls of the whole machine in {line['met_apart_from_stalls']}"
+                     if "met_apart_from_stalls" in line else ""))
         print(json.dumps(report["machine"]))
     return 0
 
@@ -542,12 +643,18 @@ def restart_tracking_after_fault(serve: Serve) -> None:
             time.sleep(2.0)
 
 
-def met_targets(result: dict) -> bool:
+def met_targets(result: dict, apart_from_stalls: bool = False) -> bool:
     """The issue's targets at 100 Hz: 0 missed ticks, 0 link errors, no FAULT, lateness p99 <= 500 us
-    (and for a, at least 1,000 status requests/s)."""
-    p99 = result.get("lateness_p99_us")
-    ok = (p99 is not None and p99 <= 500.0 and not result.get("missed_ticks") and not result.get("link_errors")
-          and not result.get("fault_seen"))
+    (and for a, at least 1,000 status requests/s).  ``apart_from_stalls``: with the late cycles and
+    missed ticks that came in stalls of the whole machine left out (p99 <= 500 us is then "at most
+    1 % of the other cycles later than 500 us")."""
+    if apart_from_stalls:
+        missed = result.get("missed_ticks", 0) - result.get("missed_ticks_in_stalls", 0)
+        on_time = result.get("share_later_than_500_us_apart_from_stalls", 1.0) <= 0.01
+    else:
+        missed = result.get("missed_ticks")
+        on_time = result.get("lateness_p99_us") is not None and result["lateness_p99_us"] <= 500.0
+    ok = on_time and not missed and not result.get("link_errors") and not result.get("fault_seen")
     if result.get("scenario") == "a":
         ok = ok and result.get("status_rps", 0.0) >= 1000.0
     return bool(ok)
@@ -565,6 +672,10 @@ def describe(kind: str, result: dict) -> str:
             + (f", workbench {result['workbench_calls']}" if "workbench_calls" in result else "")
             + (f", CPU us per cycle: {', '.join(cpu)}" if cpu else "")
             + (f", host steal {100 * result['steal_share']:.1f}%" if "steal_share" in result else "")
+            + (f", machine stalls: {result['later_than_500_us_in_stalls']} of {result['later_than_500_us']} cycles "
+               f">500 us and {result['missed_ticks_in_stalls']:.0f} missed ticks (witness gaps "
+               f"{result['witness_gaps']}, longest {result['longest_witness_gap_ms']:.1f} ms)"
+               if "later_than_500_us_in_stalls" in result else "")
             + (f", controller at nice {result['nice']}" if result.get("nice") is not None else "")
             + f", load {result['load_average_1min']:.1f}")
 
@@ -580,6 +691,8 @@ def summarise(runs: list[dict]) -> dict:
         p99s = known + [None] * (len(mine) - len(known))
         out[kind] = {"runs": len(mine), "lateness_p99_us": p99s, "median_p99_us": p99s[len(p99s) // 2],
                      "met": sum(r["met_targets"] for r in mine)}
+        if all("met_targets_apart_from_stalls" in r for r in mine):
+            out[kind]["met_apart_from_stalls"] = sum(r["met_targets_apart_from_stalls"] for r in mine)
     return out
 
 

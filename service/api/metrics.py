@@ -6,19 +6,34 @@ Histograms are fed with every cycle's samples, which the controller sends with i
 write, total).  The counters and gauges come from the latest snapshot at scrape time: cycles,
 missed ticks, overruns, link errors, stale readings, extrapolated readings, client losses, the
 state (one ``xymount_state{state=...}`` series per state, 1 for the current one), the following
-error, whether the controller is attached, and the calibration run in progress.  The metrics live
+error, whether the controller is attached, and the calibration run in progress.
+
+``GET /api/v1/late-cycles`` (JSON) lists the last :data:`LATE_CYCLES_KEPT` cycles that started
+more than 500 us after their tick or after missed ticks, each with when it was due (the
+machine's CLOCK_MONOTONIC and UTC): a histogram says how many, this says when, so that a late
+cycle can be set beside what else the machine did then.  The metrics live
 in a registry of this app (not prometheus-client's global one), so two apps in one process
 (tests) do not share numbers.  docs/service.md lists them.
 """
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+import collections
+import datetime
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request, Response
 from prometheus_client import CollectorRegistry, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
+from service.api.gate import API_PREFIX
+from service.control.messages import LATE_CYCLE_S
 from service.control.states import State
+
+#: How many late cycles GET /api/v1/late-cycles keeps (the oldest go first).
+LATE_CYCLES_KEPT = 2048
 
 _LATENESS_BUCKETS = (25e-6, 50e-6, 75e-6, 100e-6, 150e-6, 200e-6, 300e-6, 400e-6, 500e-6, 750e-6, 1e-3, 2e-3,
                      5e-3, 10e-3, 20e-3, 50e-3, 0.1)
@@ -42,11 +57,14 @@ class ServiceMetrics:
                                ["stage"], buckets=_STAGE_BUCKETS, registry=self.registry)
         self.snapshot = None
         self.client = None
+        #: (due CLOCK_MONOTONIC s, lateness s, missed ticks) of the latest late cycles, oldest first
+        self.late_cycles: collections.deque = collections.deque(maxlen=LATE_CYCLES_KEPT)
         self.calibration = None
         self.registry.register(_Latest(self))
 
     def observe_snapshot(self, snap) -> None:
         self.snapshot = snap
+        self.late_cycles.extend(snap.late_cycles)
         for value in snap.lateness_s:
             self.lateness.observe(value)
         total = self.stage.labels("total")
@@ -127,5 +145,20 @@ def build_metrics_router() -> APIRouter:
         service_metrics: ServiceMetrics = request.app.state.metrics
         service_metrics.client = request.app.state.controller
         return Response(service_metrics.render(), media_type=CONTENT_TYPE_LATEST)
+
+    @router.get(f"{API_PREFIX}/late-cycles", tags=["monitoring"],
+                summary="When the latest late cycles were due, how late they started, the ticks they missed")
+    async def late_cycles(request: Request, since_monotonic_s: Annotated[float | None, Query(
+            allow_inf_nan=False, description="only the cycles due after this CLOCK_MONOTONIC time")] = None) -> dict:
+        service_metrics: ServiceMetrics = request.app.state.metrics
+        to_unix = time.time() - time.monotonic()
+        cycles = [{"due_monotonic_s": due,
+                   "due_utc": datetime.datetime.fromtimestamp(due + to_unix, datetime.timezone.utc)
+                   .isoformat(timespec="microseconds").replace("+00:00", "Z"),
+                   "lateness_us": 1e6 * lateness, "missed_ticks": missed}
+                  for due, lateness, missed in service_metrics.late_cycles
+                  if since_monotonic_s is None or due > since_monotonic_s]
+        return {"threshold_us": 1e6 * LATE_CYCLE_S, "kept": LATE_CYCLES_KEPT, "now_monotonic_s": time.monotonic(),
+                "cycles": cycles}
 
     return router

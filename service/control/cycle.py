@@ -247,7 +247,8 @@ class Controller:
         self._closing = False
         self._status_cache: tuple[float, dict] | None = None
         self._park_override: tuple[float, float] | None = None  # a park position set at run time
-        #: Called after every cycle with (lateness_s, work_s): the controller process's snapshots.
+        #: Called after every cycle with (tick, work_s), the tick a ticker.Tick: the controller
+        #: process's snapshots.
         self.on_cycle = None
 
     @property
@@ -331,7 +332,7 @@ class Controller:
             if elapsed > self.period_s:
                 self.metrics.overruns += 1
             if self.on_cycle is not None:
-                self.on_cycle(tick.lateness_s, elapsed)
+                self.on_cycle(tick, elapsed)
             if self._measurements:
                 await self._measure_between_cycles(tick.deadline_s)
 

@@ -179,6 +179,12 @@ class ErrorInfo:
     message: str
 
 
+#: A cycle that started this much after its tick, or after missed ticks, travels in the snapshot
+#: with its times (GET /api/v1/late-cycles): when it was due, so that it can be set beside what
+#: else the machine did then.
+LATE_CYCLE_S = 500e-6
+
+
 @dataclass(frozen=True, slots=True)
 class Snapshot:
     """The controller's state after a cycle: what ``GET /status`` shows, and the samples since the
@@ -192,6 +198,9 @@ class Snapshot:
     cycle_s: tuple = ()
     stages_s: dict = field(default_factory=dict)  # stage name -> that stage's times since the last one
     mono_s: float = 0.0  # CLOCK_MONOTONIC when it was taken (the same clock in both processes)
+    #: (due, lateness, missed ticks) of the cycles since the last one that started more than
+    #: LATE_CYCLE_S after their tick or after missed ticks; due is CLOCK_MONOTONIC
+    late_cycles: tuple = ()
 
 
 @dataclass(frozen=True, slots=True)

@@ -179,6 +179,7 @@ class ControllerServer:
         self._cycles_since = 0
         self._lateness: list[float] = []
         self._work: list[float] = []
+        self._late: list[tuple[float, float, int]] = []  # (due, lateness, missed ticks)
         self._summary: dict | None = None
         self._summary_mono = -1.0
         self._tasks: set[asyncio.Task] = set()
@@ -280,8 +281,11 @@ class ControllerServer:
             pass
 
     # --- after every cycle --------------------------------------------------------------------
-    def _after_cycle(self, lateness_s: float, work_s: float) -> None:
+    def _after_cycle(self, tick, work_s: float) -> None:
+        lateness_s = tick.lateness_s
         self._lateness.append(lateness_s)
+        if lateness_s > m.LATE_CYCLE_S or tick.missed:
+            self._late.append((tick.deadline_s, lateness_s, tick.missed))
         self._work.append(work_s)
         self._cycles_since += 1
         now = time.monotonic()
@@ -292,6 +296,7 @@ class ControllerServer:
         if writer is None or writer.is_closing() or writer.transport.get_write_buffer_size() > MAX_UNREAD_BYTES:
             if len(self._lateness) > 1000:  # nobody reads: keep only recent samples
                 del self._lateness[:-100], self._work[:-100]
+                del self._late[:-100]
             return
         self._send(writer, self._snapshot(now))
 
@@ -318,9 +323,10 @@ class ControllerServer:
             self._summary = controller.metrics.summary(controller.rate_hz)
             self._summary_mono = now
         self._seq += 1
-        lateness, work = tuple(self._lateness), tuple(self._work)
+        lateness, work, late = tuple(self._lateness), tuple(self._work), tuple(self._late)
         self._lateness.clear()
         self._work.clear()
+        self._late.clear()
         self._cycles_since = 0
         ts = controller.time_source
         info = self.info | {"time_source": {"name": ts.name, "epoch_unix_s": getattr(ts, "epoch_unix_s", None)},
@@ -334,7 +340,7 @@ class ControllerServer:
         metrics = controller.metrics
         cycle = self._summary | {name: getattr(metrics, name) for name in _COUNTERS}
         return m.Snapshot(self._seq, controller.snapshot(cycle, now), info, encoder=controller.encoder,
-                          lateness_s=lateness, cycle_s=work, stages_s=stages, mono_s=now)
+                          lateness_s=lateness, cycle_s=work, stages_s=stages, mono_s=now, late_cycles=late)
 
 
 def _recent(ring, k: int) -> tuple:

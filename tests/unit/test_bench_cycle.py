@@ -142,3 +142,90 @@ def test_a_repeat_of_zero_is_refused(capsys):
     with pytest.raises(SystemExit):
         cycle.parse_args(["--repeat", "0"])
     assert "--repeat must be at least 1" in capsys.readouterr().err
+
+
+# --- the stall witness ---------------------------------------------------------------------------
+def _late(due: float, lateness_us: float, missed: int = 0) -> dict:
+    return {"due_monotonic_s": due, "lateness_us": lateness_us, "missed_ticks": missed}
+
+
+def _witness(cpu: int, gaps: list) -> dict:
+    return {"cpu": cpu, "scheduling": "SCHED_FIFO 1", "gaps": gaps}
+
+
+def test_a_late_cycle_is_a_stall_only_where_every_witness_stood_still_then():
+    # The machine stood still from 10.000 to 10.014 s: the witness's gap, and a cycle due at 10.004
+    # that started at 10.0145 (10.5 ms late).  A cycle late at 20 s (its CPU busy, the other
+    # CPU's witness awake) is not a stall.
+    reports = [_witness(0, [[9.9995, 10.0142]])]
+    in_stall = _late(10.004, 10_500.0)
+    ordinary = _late(20.0, 4_000.0)
+    assert cycle.in_stall(in_stall, reports, 0.01)
+    assert not cycle.in_stall(ordinary, reports, 0.01)
+    # With a second witness that was awake then, the machine did not stand still.
+    assert not cycle.in_stall(in_stall, reports + [_witness(1, [[30.0, 30.01]])], 0.01)
+    # A cycle after missed ticks: the stall began at its first missed tick, not at its own.
+    after_missed = _late(10.01, 4_300.0, missed=1)  # first missed tick 10.000, started 10.0143
+    assert cycle.in_stall(after_missed, reports, 0.01)
+    assert not cycle.in_stall(_late(10.03, 4_300.0, missed=1), reports, 0.01)
+    # No witness: nothing is put down to a stall.
+    assert not cycle.in_stall(in_stall, [], 0.01)
+
+
+def test_stall_attribution_counts_and_leaves_the_stalls_out():
+    reports = [_witness(0, [[9.9995, 10.0142], [50.0, 50.003]])]
+    late = [_late(10.004, 10_500.0), _late(10.01, 4_300.0, missed=1)] + [_late(20.0 + i, 700.0) for i in range(5)]
+    out = cycle.stall_attribution(late, reports, window_s=100.0, cycles=1000.0, period_s=0.01)
+    assert out["later_than_500_us"] == 7 and out["later_than_500_us_in_stalls"] == 2
+    assert out["missed_ticks_in_stalls"] == 1
+    assert out["share_later_than_500_us_apart_from_stalls"] == pytest.approx(5 / 1000)
+    assert out["witness_gaps"] == 2 and out["longest_witness_gap_ms"] == pytest.approx(14.7)
+    assert out["witness_gap_share"] == pytest.approx((0.0147 + 0.003) / 100.0)
+    # The targets apart from stalls: 0.5 % of the other cycles late, the missed tick in a stall.
+    result = {"scenario": "d", "missed_ticks": 1, "lateness_p99_us": 900.0, "link_errors": 0, **out}
+    assert not cycle.met_targets(result)
+    assert cycle.met_targets(result, apart_from_stalls=True)
+    # A missed tick outside the stalls, or a link error, still fails.
+    assert not cycle.met_targets(result | {"missed_ticks": 2}, apart_from_stalls=True)
+    assert not cycle.met_targets(result | {"link_errors": 1}, apart_from_stalls=True)
+    # More than 1 % of the other cycles late fails too.
+    assert not cycle.met_targets(result | {"share_later_than_500_us_apart_from_stalls": 0.02},
+                                 apart_from_stalls=True)
+
+
+def test_the_witnesses_keep_off_the_controllers_cpu():
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("needs two CPUs")
+    assert cycle.witness_cpus({"cpu": cpus[-1]}) == cpus[:-1]
+    assert cycle.witness_cpus({"cpu": None, "realtime_priority": 20}) == cpus  # below the real-time controller
+    assert cycle.witness_cpus({"cpu": None, "realtime_priority": None}) == []  # it would compete
+
+
+def test_the_witness_reports_the_time_it_was_stopped():
+    import signal
+    import time
+
+    cpu = sorted(os.sched_getaffinity(0))[0]
+    witness = cycle.start_witnesses([cpu])[0]  # watching once this returns
+    try:
+        # Stopped for a hundred of its wake-ups, as a stopped machine would stop it.
+        os.kill(witness.pid, signal.SIGSTOP)
+        stopped = time.monotonic()
+        time.sleep(0.1)
+        resumed = time.monotonic()
+        os.kill(witness.pid, signal.SIGCONT)
+    finally:
+        report = cycle.stop_witnesses([witness])[0]
+    assert report["cpu"] == cpu and report["wakes"] > 0
+    assert report["scheduling"].startswith(("SCHED_FIFO", "nice"))
+    assert report["start_monotonic_s"] < stopped
+    assert [g for g in report["gaps"] if g[0] <= stopped and g[1] >= resumed], report["gaps"]
+
+
+def test_the_witness_refuses_a_gap_shorter_than_its_period(capsys):
+    from bench import stall_witness
+
+    with pytest.raises(SystemExit):
+        stall_witness.main(["--cpu", "0", "--period-us", "1000", "--gap-us", "500"])
+    assert "--gap-us" in capsys.readouterr().err
