@@ -313,6 +313,8 @@ def window(before: dict, after: dict) -> dict:
 #: it started: the witnesses wake every millisecond, so their gaps begin up to one period early
 #: and end up to one period (and their own wake-up) late.
 STALL_SLACK_S = 1.5e-3
+#: at most this many late cycles, and witness gaps, are listed in a run's JSON
+LATE_CYCLES_LISTED = 300
 
 
 def witness_cpus(process: dict) -> list[int]:
@@ -374,6 +376,10 @@ def stall_attribution(late: list[dict], reports: list[dict], window_s: float, cy
            "missed_ticks_in_stalls": sum(c["missed_ticks"] for c in stalled)}
     if cycles:
         out["share_later_than_500_us_apart_from_stalls"] = (len(later) - len(later_stalled)) / cycles
+    # Each late cycle of the run (the first LATE_CYCLES_LISTED), for a look at when they came.
+    out["late_cycles"] = [{"due_monotonic_s": c["due_monotonic_s"], "lateness_us": round(c["lateness_us"]),
+                           "missed_ticks": c["missed_ticks"], "in_stall": c in stalled} for c in late[:LATE_CYCLES_LISTED]]
+    out["witness_gaps_ms"] = [[round(s, 4), round(1e3 * (e - s), 1)] for r in reports for s, e in r["gaps"]][:LATE_CYCLES_LISTED]
     return out
 
 
