@@ -361,9 +361,10 @@ def stall_attribution(late: list[dict], reports: list[dict], window_s: float, cy
                       period_s: float = 0.01) -> dict:
     """The late cycles of a run beside the witnesses' gaps: how many came in stalls of the whole
     machine, and the run's numbers without them."""
-    stalled = [c for c in late if in_stall(c, reports, period_s)]
+    flags = [in_stall(c, reports, period_s) for c in late]
+    stalled = [c for c, flag in zip(late, flags) if flag]
     later = [c for c in late if c["lateness_us"] > 500.0]
-    later_stalled = [c for c in later if c in stalled]
+    later_stalled = [c for c in stalled if c["lateness_us"] > 500.0]
     gap_s = [sum(end - start for start, end in r["gaps"]) for r in reports]
     out = {"witness_cpus": [r["cpu"] for r in reports], "witness_scheduling": sorted({r["scheduling"] for r in reports}),
            "witness_gaps": sum(len(r["gaps"]) for r in reports),
@@ -378,7 +379,8 @@ def stall_attribution(late: list[dict], reports: list[dict], window_s: float, cy
         out["share_later_than_500_us_apart_from_stalls"] = (len(later) - len(later_stalled)) / cycles
     # Each late cycle of the run (the first LATE_CYCLES_LISTED), for a look at when they came.
     out["late_cycles"] = [{"due_monotonic_s": c["due_monotonic_s"], "lateness_us": round(c["lateness_us"]),
-                           "missed_ticks": c["missed_ticks"], "in_stall": c in stalled} for c in late[:LATE_CYCLES_LISTED]]
+                           "missed_ticks": c["missed_ticks"], "in_stall": flag}
+                          for c, flag in zip(late[:LATE_CYCLES_LISTED], flags)]
     out["witness_gaps_ms"] = [[round(s, 4), round(1e3 * (e - s), 1)] for r in reports for s, e in r["gaps"]][:LATE_CYCLES_LISTED]
     return out
 
@@ -435,6 +437,7 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
     import httpx
 
     with httpx.Client(base_url=serve.url, timeout=30) as root:
+        # What the controller's tuning achieved (set once, when it started).
         process = (root.get("/api/v1/status").json().get("controller") or {}).get("process", {})
         witnesses = start_witnesses(witness_cpus(process)) if witness else []
         helpers = start_helpers(kind, serve, duration_s, files)
@@ -479,7 +482,6 @@ def measure(serve: Serve, kind: str, duration_s: float, files: dict, busy: bool 
             out[f"{name}_cpu_us_per_cycle"] = 1e6 * (spent - cpu_before[name]) / out["cycles"]
     if steal_before and steal_after and steal_after[1] > steal_before[1]:
         out["steal_share"] = (steal_after[0] - steal_before[0]) / (steal_after[1] - steal_before[1])
-    process = (status.get("controller") or {}).get("process", {})  # what the controller's tuning achieved
     out |= {"scenario": kind, "busy_loops": busy, "state_at_end": status["state"], "fault_seen": faulted,
             "fault_reason": status["fault"], "load_average_1min": max(load_before, load_average()),
             **{key: process.get(key) for key in ("realtime_priority", "slice_us", "nice", "spin_us",

@@ -27,6 +27,10 @@ class FakeMount:
         self.moving = False
         self.connects = 0
         self.drop_reads = 0  # the next this many encoder reads time out (a late or lost reply)
+        #: the next encoder read holds the caller's event loop this long (as a stalled machine
+        #: would hold the cycle), and notes when it began in ``held_at``
+        self.hold_next_read_s = 0.0
+        self.held_at: float | None = None
 
     def _check(self) -> None:
         if self.link_down:
@@ -43,6 +47,10 @@ class FakeMount:
         pass
 
     async def read_encoders(self) -> EncoderReading:
+        if self.hold_next_read_s:
+            self.held_at = time.monotonic()
+            time.sleep(self.hold_next_read_s)  # on purpose: blocking, the cycle itself is held
+            self.hold_next_read_s = 0.0
         self._check()
         if self.drop_reads > 0:
             self.drop_reads -= 1

@@ -68,56 +68,33 @@ def test_metrics_are_prometheus_text_with_the_cycle_histograms_counters_and_stat
     assert value(text, 'xymount_cycle_stage_seconds_count{stage="model"}') >= 1
 
 
-class StallingMount(FakeMount):
-    """A fake mount whose next encoder read holds the controller's event loop for ``stall_s``."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.stall_s = 0.0
-        self.stalled_at: float | None = None
-
-    async def read_encoders(self):
-        if self.stall_s:
-            self.stalled_at = time.monotonic()
-            time.sleep(self.stall_s)  # on purpose: the cycle itself is held, as a stalled machine would
-            self.stall_s = 0.0
-        return await super().read_encoders()
-
-
-def test_late_cycles_are_listed_with_when_they_were_due(tmp_path):
-    config = ServiceConfig.model_validate({"site": {"latitude_deg": 40.0, "longitude_deg": 10.0, "dut1_s": 0.0},
-                                           "data_dir": str(tmp_path)})
-    mount = StallingMount()
-    service = FakeMountService(config, mount, token=TOKEN)
-    try:
-        r = service.http.get("/late-cycles")
-        assert r.status_code == 200, r.text
-        body = r.json()
-        assert body["threshold_us"] == 500.0 and body["kept"] >= 1000
-        since = time.monotonic()
-        mount.stall_s = 0.045  # four and a half periods at 100 Hz
-        held = None
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline:  # until the held cycle's successor is listed
-            cycles = service.http.get("/late-cycles", params={"since_monotonic_s": since}).json()["cycles"]
-            held = [c for c in cycles if c["missed_ticks"] >= 3]
-            if held:
-                break
-            time.sleep(0.01)
-        assert held, "the cycle after the held one is not listed"
-        first = held[0]
-        # Its first missed tick came in the hold (at most a period after it began; before it only
-        # as far as the held cycle itself started late), and it started after the hold ended.
-        period = 0.01
-        first_missed = first["due_monotonic_s"] - first["missed_ticks"] * period
-        assert mount.stalled_at - 3 * period <= first_missed <= mount.stalled_at + period
-        assert first["due_monotonic_s"] + 1e-6 * first["lateness_us"] >= mount.stalled_at + 0.045
-        assert first["due_utc"].endswith("Z")
-        # Every cycle listed is late or missed ticks; none due before "since".
-        assert all(c["lateness_us"] > 500.0 or c["missed_ticks"] for c in cycles)
-        assert all(c["due_monotonic_s"] > since for c in cycles)
-        # A bad "since" is refused with a reason, not a 500.
-        r = service.http.get("/late-cycles", params={"since_monotonic_s": "nan"})
-        assert r.status_code == 422 and "finite" in r.json()["message"]
-    finally:
-        service.close()
+def test_late_cycles_are_listed_with_when_they_were_due(served):
+    r = served.http.get("/late-cycles")
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["threshold_us"] == 500.0 and body["kept"] >= 1000
+    since = time.monotonic()
+    served.mount.hold_next_read_s = 0.045  # four and a half periods at 100 Hz
+    held = None
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:  # until the held cycle's successor is listed
+        cycles = served.http.get("/late-cycles", params={"since_monotonic_s": since}).json()["cycles"]
+        held = [c for c in cycles if c["missed_ticks"] >= 3]
+        if held:
+            break
+        time.sleep(0.01)
+    assert held, "the cycle after the held one is not listed"
+    first = held[0]
+    # Its first missed tick came in the hold (at most a period after it began; before it only
+    # as far as the held cycle itself started late), and it started after the hold ended.
+    period = 0.01
+    first_missed = first["due_monotonic_s"] - first["missed_ticks"] * period
+    assert served.mount.held_at - 3 * period <= first_missed <= served.mount.held_at + period
+    assert first["due_monotonic_s"] + 1e-6 * first["lateness_us"] >= served.mount.held_at + 0.045
+    assert first["due_utc"].endswith("Z")
+    # Every cycle listed is late or missed ticks; none due before "since".
+    assert all(c["lateness_us"] > 500.0 or c["missed_ticks"] for c in cycles)
+    assert all(c["due_monotonic_s"] > since for c in cycles)
+    # A bad "since" is refused with a reason, not a 500.
+    r = served.http.get("/late-cycles", params={"since_monotonic_s": "nan"})
+    assert r.status_code == 422 and "finite" in r.json()["message"]
