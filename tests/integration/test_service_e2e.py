@@ -201,13 +201,15 @@ def test_track_a_star_for_simulated_minutes(tmp_path):
             _, t, place = svc.simulator.atomic(("call", "update", ()), ("get", "time_s"), ("call", "true_pointing", ()))
             return t, place
 
-        errors, start_t, start_lb = [], None, None
+        errors, walls, start_t, start_lb = [], [], None, None
         t_device = 0.0
         # Bounded by wall time, not by a count of polls: how many polls fit in 120 simulated
         # seconds depends on how fast this machine answers them.
         give_up = time.monotonic() + 120.0 / speed * 4 + 60.0
         while time.monotonic() < give_up:
+            wall_before = time.monotonic()
             t_device, (l_true, b_true) = svc.device_call(sample)
+            walls.append((wall_before, time.monotonic()))
             if start_t is None:
                 start_t, start_lb = t_device, (l_true, b_true)
             star_l, star_b = star.true_lb(epoch + t_device)
@@ -216,16 +218,35 @@ def test_track_a_star_for_simulated_minutes(tmp_path):
                 break
             assert svc.status()["state"] == "TRACKING"
             svc.controller  # keep polling through the API's state, not a sleep
-        errors = np.array(errors)
+        late_cycles = svc.get("/late-cycles").json()["cycles"]
+        errors, walls = np.array(errors), np.array(walls)
+        # A cycle the machine held back (a stall of the whole machine, or another process on the
+        # controller's CPU) leaves the axes where the last command put them until the next one:
+        # at 10x a 100 ms stall is a second of sky, 15", and the servo takes about 40 ms of wall
+        # time (0.4 simulated s) to catch up. Samples from the last punctual tick before such a
+        # cycle to 0.1 s after it are the machine's doing, not the pointing's, and are set aside
+        # (the controller lists those cycles with when they were due); the rest must hold the star.
+        period = 1.0 / svc.config.cycle.rate_hz
+        held = np.zeros(errors.size, dtype=bool)
+        for late in late_cycles:
+            lateness = late["lateness_us"] * 1e-6
+            if late["missed_ticks"] == 0 and lateness < 2e-3:
+                continue  # at most 0.3" at 10x
+            first = late["due_monotonic_s"] - (late["missed_ticks"] + 1) * period
+            last = late["due_monotonic_s"] + lateness + 0.1
+            held |= (walls[:, 1] > first) & (walls[:, 0] < last)
+        punctual = errors[~held]
         moved = float(sky_separation_arcsec(*start_lb, l_true, b_true)) / 3600.0
         print(f"\ntrack: {t_device - start_t:.0f} simulated s, {errors.size} samples, star moved {moved:.2f} deg; "
-              f"error median {np.median(errors):.2f}\", p99 {np.percentile(errors, 99):.2f}\", max {errors.max():.2f}\"")
+              f"error median {np.median(errors):.2f}\", p99 {np.percentile(errors, 99):.2f}\", max {errors.max():.2f}\"; "
+              f"{held.sum()} samples near cycles the machine held back; without them p99 "
+              f"{np.percentile(punctual, 99):.2f}\", max {punctual.max():.2f}\"")
         assert t_device - start_t >= 120.0 and moved > 0.3
-        # At 10x each 10 ms cycle is 0.1 s of sky motion (up to 1.5"): the samples fall between cycles,
-        # and a cycle the machine delays by 10 ms costs another 1.5" at that moment.
+        # At 10x each 10 ms cycle is 0.1 s of sky motion (up to 1.5"): the samples fall between cycles.
+        assert held.mean() < 0.1, f"the machine held back the controller for {held.mean():.0%} of the samples"
         assert np.median(errors) < 1.0
-        assert np.percentile(errors, 99) < 2.0
-        assert errors.max() < 60.0  # never lost (a 100 ms stall of a busy machine costs 15" at 10x)
+        assert np.percentile(punctual, 99) < 2.0
+        assert errors.max() < 60.0  # never lost, even in a stall (100 ms of a busy machine costs 15" at 10x)
 
 
 def test_pulling_the_link_faults_within_three_cycles_and_the_axes_stop(tmp_path):
