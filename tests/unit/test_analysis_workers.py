@@ -10,6 +10,7 @@ import signal
 import time
 
 import pytest
+from threadpoolctl import threadpool_limits
 
 from service import errors
 from service.api.analysis_workers import AnalysisWorkers
@@ -55,7 +56,11 @@ def test_fit_suggest_and_diagnose_answer_from_a_worker_process_as_they_do_in_the
     try:
         for path in ("/fit?preset=basic", "/suggest?preset=basic", "/diagnose?preset=basic"):
             a = worker.http.post(path, content=CSV, headers=AUTH)
-            b = inline.http.post(path, content=CSV, headers=AUTH)
+            # The inline service runs in this process: with the linear algebra library on as many
+            # threads as `xymount serve` gives its own process (api.analysis_blas_threads, as the
+            # workers have), since how a product is split between threads changes its last bits.
+            with threadpool_limits(limits=inline.app.state.config.api.analysis_blas_threads, user_api="blas"):
+                b = inline.http.post(path, content=CSV, headers=AUTH)
             assert a.status_code == b.status_code == 200, (path, a.text, b.text)
             assert a.headers["content-type"] == "application/json"
             if path.startswith("/diagnose"):  # the plot URLs name each service's own port
