@@ -119,6 +119,10 @@ class ActiveModel:
         return {"id": self.id, "name": self.name}
 
 
+class _HeldBack(Exception):
+    """A star measurement the machine held back past its moment: it waits for the next cycle."""
+
+
 @dataclass
 class _Request:
     kind: str
@@ -242,6 +246,9 @@ class Controller:
         self._profile_b = AxisProfile(config.axes.B.max_rate_deg_s, config.axes.B.max_accel_deg_s2)
         self._requests: list[_Request] = []
         self._measurements: list[_Request] = []
+        self._measure_deferred_because = ""  # why the latest measurement waited for the next cycle
+        self._cycle_measured = False  # whether the latest cycle had a fresh reading (not extrapolated)
+        self._cycle_after_missed_ticks = False  # whether ticks were missed before the latest cycle
         self._ticker: TimerfdTicker | None = None
         self._task: asyncio.Task | None = None
         self._closing = False
@@ -314,6 +321,7 @@ class Controller:
             self.cycle_index = self.metrics.cycles
             self.tick_index = tick.index
             self.metrics.missed_ticks += tick.missed
+            self._cycle_after_missed_ticks = tick.missed > 0
             if tick.missed >= 5:
                 log.warning("the machine did not run the controller for about %.0f ms (%d ticks missed); "
                             "consider cycle.realtime_priority", tick.missed * self.period_s * 1e3, tick.missed)
@@ -347,6 +355,7 @@ class Controller:
         stages["read"].add(t1 - t0)
         state = self.sm.state
         measured = reading is not None
+        self._cycle_measured = measured
         if reading is None and self._read_bad and state is not State.FAULT and self.encoder is not None:
             # The debounce: a reading that did not come (late reply, lost frame) is replaced by
             # one extrapolated from the last good ones, so the trajectory goes on; FAULT only
@@ -869,6 +878,14 @@ class Controller:
         and (with the half-cycle lead) on the star's place for that instant, so the encoders read
         before and after the exposure agree and the exposure sees no tracking lag.  Nothing else
         talks to the device meanwhile: this runs in the cycle's own task.
+
+        If the machine holds this task back past the next tick (a reading that comes back that
+        late, or a wake-up that late), the axis has stood on a setpoint meant for an earlier
+        instant while the star moved on (a 100 ms stall is 1.5" of sidereal motion); after such
+        a stall the setpoints take a few cycles to catch the star up (the mount is not on
+        target), and the first cycle after missed ticks may send a command worked out before
+        them; after a cycle without a fresh reading whether it is on target is not known.  In
+        each case the measurement, and those after it, wait for the next cycle.
         """
         period = self.period_s
         # Half-way through the hold, where the setpoints aim; later if the machine ran this cycle
@@ -887,9 +904,15 @@ class Controller:
         delay = at - time.monotonic()
         if delay > 0.0:
             await asyncio.sleep(delay)
-        for request in requests:
+        for i, request in enumerate(requests):
             try:
-                result = await self._measure(*request.payload)
+                # Held back past the next tick: the setpoint was for an instant long gone.
+                result = await self._measure(*request.payload, latest_mono_s=deadline_s + period)
+            except _HeldBack as why:
+                self.metrics.measurements_deferred += 1
+                self._measure_deferred_because = str(why)
+                self._measurements = requests[i:] + self._measurements
+                return
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # noqa: BLE001 - the caller gets it; the cycle must go on
@@ -902,14 +925,30 @@ class Controller:
             if not request.future.done():
                 request.future.set_result(result)
 
-    async def _measure(self, target_name: str | None, camera: bool) -> StarMeasurement:
+    async def _measure(self, target_name: str | None, camera: bool, *,
+                       latest_mono_s: float = math.inf) -> StarMeasurement:
+        """Raises _HeldBack if the first reading is not back by ``latest_mono_s`` (time.monotonic())."""
         target = self.target
         if self.sm.state is not State.TRACKING or not isinstance(target, Sidereal):
             raise StateError(f"a star measurement needs the mount tracking a star on target; the state is "
                              f"{self.sm.state.value}" + (f" ({self.sm.reason})" if self.sm.reason else ""))
         if target_name is not None and target.name != target_name:
             raise StateError(f"the mount is tracking {target.name or 'another star'!r}, not {target_name!r}")
+        if self._cycle_after_missed_ticks:
+            # The command that cycle sent may have been worked out before the machine stood still
+            # (with the one-transaction cycle it always was): the axis holds a place the star left.
+            raise _HeldBack("the machine missed ticks before the last cycle")
+        if not self._cycle_measured:
+            # on_target is judged on real readings only: after an extrapolated one it is not known.
+            raise _HeldBack("the last cycle had no fresh reading from the drive")
+        if not self.on_target:
+            # Catching up (after a cycle the machine held back, say): the setpoint trails the star.
+            raise _HeldBack(f"the mount was not on the star (following error {self.following_error_arcsec:.1f}\")")
+        if time.monotonic() > latest_mono_s:
+            raise _HeldBack("the machine ran the measurement after the next tick was due")
         before = await self.mount.read_encoders()
+        if time.monotonic() > latest_mono_s:
+            raise _HeldBack("the first reading came back after the next tick was due")
         utc = self.time_source.utc_unix_s(before)
         star_l, star_b = target.true_lb(utc)
         offset = None
@@ -934,10 +973,15 @@ class Controller:
             raise StateError("the command cycle is not running")
         future = asyncio.get_running_loop().create_future()
         self._measurements.append(_Request("measure", (target_name, camera), future))
+        deferred = self.metrics.measurements_deferred
         try:
             return await asyncio.wait_for(future, REQUEST_TIMEOUT_S)
         except asyncio.TimeoutError:
-            raise StateError("the command cycle did not take the measurement in time") from None
+            why = ""
+            if self.metrics.measurements_deferred > deferred and self._measure_deferred_because:
+                why = f"; it waited for the next cycle, the last time because {self._measure_deferred_because}"
+            raise StateError(f"the command cycle did not take the measurement within {REQUEST_TIMEOUT_S:g} s"
+                             f"{why}") from None
 
     # --- the API's entry points -----------------------------------------------------------------
     def _now_utc(self) -> float:

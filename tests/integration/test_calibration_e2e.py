@@ -25,6 +25,7 @@ import time
 import pytest
 
 from service.calibration.catalog import find_star
+from service.calibration.runs import CAMERA_ATTEMPTS, MAX_ENCODER_MOTION_ARCSEC
 from service.control.targets import Sidereal
 from simulator.config import CameraConfig, SimulatorConfig
 from simulator.physics import PAPER_SIZE_ERRORS
@@ -188,18 +189,29 @@ def test_calibration_finds_the_hidden_flexure_and_the_model_holds(svc, record_pr
     svc.wait_for(lambda s: s["state"] == "TRACKING" and s["on_target"], "the track to settle", max_polls=20000)
     t3 = time.monotonic()
     t0 = device_time(svc)
-    offsets, elevations, shots = [], [], []
+    offsets, elevations, shots, trailed = [], [], [], []
     for k in range(TRACK_SAMPLES):
         wait_device_time(svc, t0 + k * HOUR_S / (TRACK_SAMPLES - 1))
-        e = svc.post("/camera/expose")
-        assert e.status_code == 200, e.text
-        shot = e.json()
-        assert shot["status"] == "OK" and shot["star"] == star.name
+        # As a calibration run does: an exposure during which the encoders moved (the machine held
+        # the controller back and the axis was catching up) is trailed, and is taken again.
+        for _ in range(CAMERA_ATTEMPTS):
+            e = svc.post("/camera/expose")
+            assert e.status_code == 200, e.text
+            shot = e.json()
+            assert shot["status"] == "OK" and shot["star"] == star.name
+            if shot["encoder_motion_arcsec"] <= MAX_ENCODER_MOTION_ARCSEC:
+                break
+            trailed.append((shot["encoder_motion_arcsec"], shot["offset_arcsec"]))
+        else:
+            raise AssertionError(f"{CAMERA_ATTEMPTS} exposures in a row were trailed: {trailed[-CAMERA_ATTEMPTS:]}")
         offsets.append(shot["offset_arcsec"])
         shots.append((shot["dx_arcsec"], shot["dy_arcsec"]))
         elevations.append(svc.status()["encoder"]["el_deg"])
     assert svc.status()["state"] == "TRACKING"
     print("  offsets (dx, dy): " + ", ".join(f"({dx:+.1f}, {dy:+.1f})" for dx, dy in shots))
+    print(f"  {len(trailed)} trailed exposures taken again (encoder motion, offset): "
+          + ", ".join(f"({moved:.1f}\", {offset:.1f}\")" for moved, offset in trailed))
+    assert len(trailed) <= TRACK_SAMPLES // 3
     print(f"step 4b (tracking {star.name} for {HOUR_S / 60:g} simulated minutes, elevation "
           f"{elevations[0]:.0f} -> {elevations[-1]:.0f} deg, {time.monotonic() - t3:.1f} s real):")
     note("track_offset_rms_arcsec", rms(offsets), f"camera offset RMS {rms(offsets):.2f}\", largest {max(offsets):.2f}\" "
