@@ -64,6 +64,19 @@ async def _track_a_star(ctl):
     return star
 
 
+async def _paused_on_a_star(ctl, *, by_name: bool = False):
+    """Track a star with the started ``ctl``, then pause its cycle (the mount stays TRACKING it)
+    so that the test plays the cycle's task; returns the future of one queued measurement (of
+    the star by its name if ``by_name``) and the star."""
+    star = await _track_a_star(ctl)
+    task, ctl._task = ctl._task, None
+    ctl._closing = True
+    await task
+    future = asyncio.get_running_loop().create_future()
+    ctl._measurements.append(SimpleNamespace(payload=(star.name if by_name else None, True), future=future))
+    return future, star
+
+
 def test_measure_star_runs_between_cycles_and_returns_the_star_place():
     async def main():
         mount = CameraFakeMount()
@@ -146,13 +159,7 @@ def test_a_measurement_after_a_late_cycle_waits_for_the_axis_to_settle():
         ctl = _controller(mount)
         await ctl.start()
         try:
-            await _track_a_star(ctl)
-            # Pause the cycle (the mount stays TRACKING the star): the test plays the cycle's task.
-            task, ctl._task = ctl._task, None
-            ctl._closing = True
-            await task
-            future = asyncio.get_running_loop().create_future()
-            ctl._measurements.append(SimpleNamespace(payload=(None, True), future=future))
+            future, _ = await _paused_on_a_star(ctl)
             period = ctl.period_s
             now = time.monotonic()
             # The tick was due 0.3 periods ago and its command went out just now: the half-way
@@ -196,13 +203,7 @@ def test_a_measurement_the_machine_holds_back_waits_for_the_next_cycle():
         ctl = _controller(mount)
         await ctl.start()
         try:
-            star = await _track_a_star(ctl)
-            # Pause the cycle (the mount stays TRACKING the star): the test plays the cycle's task.
-            task, ctl._task = ctl._task, None
-            ctl._closing = True
-            await task
-            future = asyncio.get_running_loop().create_future()
-            ctl._measurements.append(SimpleNamespace(payload=(star.name, True), future=future))
+            future, star = await _paused_on_a_star(ctl, by_name=True)
             period = ctl.period_s
             now = time.monotonic()
             ctl._command_mono = now - 0.5 * period  # the command went out in time
@@ -238,12 +239,7 @@ def test_a_measurement_waits_while_the_mount_catches_up_or_its_place_is_not_know
         ctl = _controller(mount)
         await ctl.start()
         try:
-            star = await _track_a_star(ctl)
-            task, ctl._task = ctl._task, None
-            ctl._closing = True
-            await task
-            future = asyncio.get_running_loop().create_future()
-            ctl._measurements.append(SimpleNamespace(payload=(star.name, True), future=future))
+            future, star = await _paused_on_a_star(ctl, by_name=True)
             if why == "not on target":
                 ctl.on_target = False
             elif why == "no fresh reading":
