@@ -194,53 +194,24 @@ def test_a_measurement_after_a_very_late_cycle_waits_for_the_next_one():
     asyncio.run(main())
 
 
-def test_a_measurement_the_machine_holds_back_waits_for_the_next_cycle():
-    """A first reading that comes back past the hold (the machine stood still in between) is not
-    used: the axis stood on a setpoint for an earlier instant while the star moved on.  The
-    measurement is taken after the next cycle instead, and not given up."""
+@pytest.mark.parametrize("why", ["reading held back", "not on target", "no fresh reading", "missed ticks"])
+def test_a_measurement_the_machine_holds_back_waits_for_a_cycle_on_the_star(why):
+    """A first reading that comes back after the next tick was due (the machine stood still in
+    between) is not used: the axis stood on a setpoint for an earlier instant while the star
+    moved on.  After a stall the setpoints take a few cycles to catch the star up (not on
+    target), and the first cycle after missed ticks may send a command worked out before them;
+    after a cycle that had to extrapolate the reading, whether it is on target is not known.  In
+    each case the measurement waits for the next cycle, with the reason noted, and is then taken,
+    not given up."""
     async def main():
         mount = CameraFakeMount()
         ctl = _controller(mount)
         await ctl.start()
         try:
-            future, star = await _paused_on_a_star(ctl, by_name=True)
-            period = ctl.period_s
-            now = time.monotonic()
-            ctl._command_mono = now - 0.5 * period  # the command went out in time
-            mount.hold_next_read_s = 2.0 * period  # but the reading comes back two periods later
-            del mount.calls[:]
-            await ctl._measure_between_cycles(now)
-            assert mount.held_at is not None
-            assert ctl.metrics.measurements_deferred == 1
-            assert not future.done() and len(ctl._measurements) == 1  # waiting, not dropped
-            assert [k for k, _ in mount.calls] == ["read"]  # read, found too late, no exposure
-
-            # The next cycle's moment, with the machine running: measured.
-            now = time.monotonic()
-            ctl._command_mono = now
-            await ctl._measure_between_cycles(now)
-            assert ctl.metrics.measurements_deferred == 1
-            assert future.done() and future.result().camera is not None
-            assert ctl._measurements == []
-            assert [k for k, _ in mount.calls] == ["read", "read", "camera", "read"]
-        finally:
-            await ctl.close()
-    asyncio.run(main())
-
-
-@pytest.mark.parametrize("why", ["not on target", "no fresh reading", "missed ticks"])
-def test_a_measurement_waits_while_the_mount_catches_up_or_its_place_is_not_known(why):
-    """After a stall the setpoints take a few cycles to catch the star up (not on target), and the
-    first cycle after missed ticks may send a command worked out before them; after a cycle that
-    had to extrapolate the reading, whether it is on target is not known.  In each case the
-    measurement waits for a cycle that is on the star, with the reason noted."""
-    async def main():
-        mount = CameraFakeMount()
-        ctl = _controller(mount)
-        await ctl.start()
-        try:
-            future, star = await _paused_on_a_star(ctl, by_name=True)
-            if why == "not on target":
+            future, _ = await _paused_on_a_star(ctl, by_name=True)
+            if why == "reading held back":
+                mount.hold_next_read_s = 2.0 * ctl.period_s  # the command went out in time, the reading did not
+            elif why == "not on target":
                 ctl.on_target = False
             elif why == "no fresh reading":
                 ctl._cycle_measured = False
@@ -250,16 +221,22 @@ def test_a_measurement_waits_while_the_mount_catches_up_or_its_place_is_not_know
             now = time.monotonic()
             ctl._command_mono = now
             await ctl._measure_between_cycles(now)
-            assert ctl.metrics.measurements_deferred == 1 and not future.done()
-            assert mount.calls == []  # nothing read or exposed
-            expected = {"not on target": "not on the star"}.get(why, why)
-            assert expected in ctl._measure_deferred_because
+            assert ctl.metrics.measurements_deferred == 1
+            assert not future.done() and len(ctl._measurements) == 1  # waiting, not dropped
+            # Nothing exposed; read only when the reading itself came too late.
+            assert [k for k, _ in mount.calls] == (["read"] if why == "reading held back" else [])
+            expected = {"reading held back": "came back after the next tick", "not on target": "not on the star"}
+            assert expected.get(why, why) in ctl._measure_deferred_because
+
             ctl.on_target = ctl._cycle_measured = True  # the next cycle: on the star again
             ctl._cycle_after_missed_ticks = False
+            del mount.calls[:]
             now = time.monotonic()
             ctl._command_mono = now
             await ctl._measure_between_cycles(now)
-            assert future.done() and future.result().camera is not None
+            assert ctl.metrics.measurements_deferred == 1
+            assert future.done() and future.result().camera is not None and ctl._measurements == []
+            assert [k for k, _ in mount.calls] == ["read", "camera", "read"]
         finally:
             await ctl.close()
     asyncio.run(main())
