@@ -925,9 +925,9 @@ class Controller:
             if not request.future.done():
                 request.future.set_result(result)
 
-    async def _measure(self, target_name: str | None, camera: bool, *,
-                       latest_mono_s: float = math.inf) -> StarMeasurement:
-        """Raises _HeldBack if the first reading is not back by ``latest_mono_s`` (time.monotonic())."""
+    async def _measure(self, target_name: str | None, camera: bool, *, latest_mono_s: float) -> StarMeasurement:
+        """Raises _HeldBack when the last cycle was not on the star (see _measure_between_cycles)
+        or the first reading is not back by ``latest_mono_s`` (time.monotonic())."""
         target = self.target
         if self.sm.state is not State.TRACKING or not isinstance(target, Sidereal):
             raise StateError(f"a star measurement needs the mount tracking a star on target; the state is "
